@@ -1,0 +1,117 @@
+// Thin typed client over the generated OpenAPI types (src/api/schema.d.ts, `npm run gen:api`).
+import createClient, { type Middleware } from "openapi-fetch";
+import type { components, paths } from "./schema";
+
+export type Schemas = components["schemas"];
+export type Job = Schemas["Job"];
+export type JobState = Schemas["JobState"];
+export type Scene = Schemas["Scene"];
+export type SceneDetail = Schemas["SceneDetail"];
+export type Options = Schemas["Options"];
+export type MethodOptions = Schemas["MethodOptions"];
+export type Option = Schemas["Option"];
+export type UploadResult = Schemas["UploadResult"];
+export type UploadSession = Schemas["UploadSession"];
+export type FileResult = Schemas["FileResult"];
+export type Warning = Schemas["Warning"];
+export type Artifact = Schemas["Artifact"];
+export type Problem = Schemas["Problem"];
+export type Worker = Schemas["Worker"];
+export type Queue = Schemas["Queue"];
+export type Info = Schemas["Info"];
+export type JobCreate = Schemas["JobCreate"];
+
+const TOKEN_KEY = "photofield.token";
+
+export function getToken(): string | null {
+  try {
+    return localStorage.getItem(TOKEN_KEY);
+  } catch {
+    return null;
+  }
+}
+
+export function setToken(token: string | null): void {
+  if (token) localStorage.setItem(TOKEN_KEY, token);
+  else localStorage.removeItem(TOKEN_KEY);
+}
+
+export function authHeaders(): Record<string, string> {
+  const t = getToken();
+  return t ? { Authorization: `Bearer ${t}` } : {};
+}
+
+/** An RFC 9457 problem raised as an exception. */
+export class ApiError extends Error {
+  status: number;
+  code: string;
+  hint?: string;
+  problem?: Partial<Problem>;
+  constructor(status: number, problem?: Partial<Problem>, fallback?: string) {
+    super(problem?.detail || problem?.title || fallback || `HTTP ${status}`);
+    this.status = status;
+    this.code = problem?.code ?? `HTTP_${status}`;
+    this.hint = problem?.hint;
+    this.problem = problem;
+  }
+}
+
+let onUnauthorized: () => void = () => {};
+export function setUnauthorizedHandler(fn: () => void): void {
+  onUnauthorized = fn;
+}
+
+const auth: Middleware = {
+  onRequest({ request }) {
+    const t = getToken();
+    if (t) request.headers.set("Authorization", `Bearer ${t}`);
+    return request;
+  },
+  onResponse({ response }) {
+    if (response.status === 401) onUnauthorized();
+    return response;
+  },
+};
+
+export const api = createClient<paths>({ baseUrl: location.origin });
+api.use(auth);
+
+/** Unwraps an openapi-fetch result, throwing ApiError on an error status. */
+export async function ok<T>(
+  p: Promise<{ data?: T; error?: unknown; response: Response }>,
+): Promise<T> {
+  const { data, error, response } = await p;
+  if (!response.ok) {
+    const prob = (typeof error === "object" && error ? error : undefined) as Partial<Problem> | undefined;
+    throw new ApiError(response.status, prob, typeof error === "string" ? error : response.statusText);
+  }
+  return data as T;
+}
+
+/** Parses a problem document from a raw Response or XHR text. */
+export function problemFromText(status: number, text: string): ApiError {
+  try {
+    return new ApiError(status, JSON.parse(text) as Partial<Problem>);
+  } catch {
+    return new ApiError(status, undefined, text.slice(0, 200) || `HTTP ${status}`);
+  }
+}
+
+/** Raw authenticated GET of a path (for blobs/text the typed client does not model well). */
+export async function getRaw(path: string, init?: RequestInit): Promise<Response> {
+  const res = await fetch(path, { ...init, headers: { ...authHeaders(), ...(init?.headers ?? {}) } });
+  if (res.status === 401) onUnauthorized();
+  if (!res.ok) throw problemFromText(res.status, await res.text());
+  return res;
+}
+
+export function artifactUrl(jobId: string, name: string): string {
+  return `/api/v1/jobs/${encodeURIComponent(jobId)}/artifacts/${encodeURIComponent(name)}`;
+}
+
+/** ws(s)://host/api/v1/jobs/{id}/stream?access_token=… (WebSocket cannot send headers). */
+export function streamUrl(jobId: string): string {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const t = getToken() ?? "";
+  return `${proto}//${location.host}/api/v1/jobs/${encodeURIComponent(jobId)}/stream?access_token=${encodeURIComponent(t)}`;
+}
