@@ -1,0 +1,157 @@
+"""Known poses: NeRF / Instant-NGP transforms*.json, or a COLMAP sparse model (binary or text). SfM is then
+skipped; the poses are validated (finite, distinct, images present), else POSES_INVALID."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from worker.context import StageContext
+from worker.errors import PipelineError
+
+MODEL_FILES = ("cameras.bin", "cameras.txt")
+
+
+def _colmap_model_dir(folder: Path) -> Path | None:
+    for cand in (folder, folder / "sparse" / "0", folder / "sparse", folder / "colmap" / "sparse" / "0",
+                 folder / "sfm" / "sparse" / "0"):
+        if any((cand / f).is_file() for f in MODEL_FILES):
+            return cand
+    sp = folder / "sparse"
+    if sp.is_dir():
+        for sub in sorted(sp.iterdir()):
+            if any((sub / f).is_file() for f in MODEL_FILES):
+                return sub
+    return None
+
+
+def detect_known_poses(path: Path) -> tuple[str, Path] | None:
+    """("transforms", folder) | ("colmap", model_dir) | None."""
+    path = Path(path)
+    if path.is_file():
+        if path.suffix.lower() == ".json":
+            return "transforms", path
+        if path.name in ("cameras.bin", "cameras.txt", "images.bin", "images.txt"):
+            return "colmap", path.parent
+        return None
+    if any(path.glob("transforms*.json")):
+        return "transforms", path
+    m = _colmap_model_dir(path)
+    if m is not None:
+        return "colmap", m
+    return None
+
+
+def _image_root(images_root: Path, model_dir: Path) -> Path:
+    """Where the COLMAP model's image names resolve: <root>/images, else <root>."""
+    for cand in (images_root / "images", images_root, model_dir.parent.parent / "images", model_dir.parent / "images"):
+        if cand.is_dir():
+            return cand
+    return images_root
+
+
+def ingest_known_poses(poses: Path, images_root: Path, work_dir: Path, config: Any, ctx: StageContext):
+    from worker.ingest import IngestedImage, IngestResult
+
+    det = detect_known_poses(poses)
+    if det is None:
+        raise PipelineError("POSES_INVALID", f"{poses} is neither a transforms*.json file nor a COLMAP model.")
+    kind, where = det
+    ctx.progress(0.1, f"reading {kind} poses")
+    if kind == "transforms":
+        scene = _load_transforms(where, config)
+    else:
+        scene = _load_colmap(where, images_root, work_dir, ctx)
+    from worker.sfm.model import validate_scene
+
+    validate_scene(scene, f"{kind} poses in {where}")
+    from worker.ingest import imageio
+
+    images = []
+    bad = []
+    for c in scene.cameras:
+        if imageio.sniff_file(Path(c.image_path)) is None:
+            bad.append(c.name)
+        images.append(IngestedImage(c.name, Path(c.image_path), c.width, c.height, "", f"known|{c.width}x{c.height}",
+                                    c.fx, Path(c.mask_path) if c.mask_path else None, source=c.image_path))
+    if bad:
+        raise PipelineError("POSES_INVALID", f"{len(bad)} image(s) named in the poses are not decodable images.",
+                            details={"images": bad[:50]})
+    from worker.ingest.preflight import check_count
+
+    warnings = check_count(len(scene.train))
+    info = {"input": str(where), "train": len(scene.train), "test": len(scene.test)}
+    return IngestResult(kind, images, [], warnings, scene, info)
+
+
+def _load_transforms(where: Path, config: Any):
+    from worker.scene import load_transforms
+
+    folder = where if where.is_dir() else where.parent
+    tmp = None
+    if where.is_file() and where.name not in ("transforms.json", "transforms_train.json"):
+        # a single pose file with another name: read it as transforms.json of its folder
+        tmp = folder / "transforms.json"
+        if tmp.exists():
+            tmp = None
+    try:
+        if where.is_file():
+            meta = json.loads(where.read_text())
+            if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
+                raise PipelineError("POSES_INVALID", f"{where.name} has no 'frames' list.")
+        else:
+            for f in sorted(folder.glob("transforms*.json")):
+                meta = json.loads(f.read_text())
+                if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list) or not meta["frames"]:
+                    raise PipelineError("POSES_INVALID", f"{f.name} has no 'frames' list.")
+        if tmp is not None:
+            shutil.copyfile(where, tmp)
+        try:
+            return load_transforms(folder, eval_split=config.eval_split if config.eval_split != "none" else "test")
+        finally:
+            if tmp is not None:
+                tmp.unlink(missing_ok=True)
+    except PipelineError:
+        raise
+    except json.JSONDecodeError as e:
+        raise PipelineError("POSES_INVALID", f"The pose file is not valid JSON: {e}") from e
+    except FileNotFoundError as e:
+        raise PipelineError("POSES_INVALID", f"An image named in the pose file is missing: {e}") from e
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise PipelineError("POSES_INVALID", f"The pose file is malformed ({type(e).__name__}: {e}).") from e
+
+
+def _load_colmap(model_dir: Path, images_root: Path, work_dir: Path, ctx: StageContext):
+    import pycolmap
+
+    from worker.sfm.model import check_camera_models, needs_undistortion, orient_and_normalise, rec_to_scene
+
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # noqa: BLE001
+        raise PipelineError("POSES_INVALID", f"Cannot read the COLMAP model in {model_dir}: {e}") from e
+    if rec.num_reg_images() == 0:
+        raise PipelineError("POSES_INVALID", f"The COLMAP model in {model_dir} has no registered images.")
+    check_camera_models(rec)
+    img_root = _image_root(Path(images_root), model_dir)
+    missing = [rec.images[i].name for i in rec.reg_image_ids() if not (img_root / rec.images[i].name).is_file()]
+    if missing:
+        raise PipelineError("POSES_INVALID", f"{len(missing)} image(s) of the COLMAP model are missing under "
+                            f"{img_root}.", details={"missing": missing[:50]})
+    names = {rec.images[i].name: Path(rec.images[i].name).name for i in rec.reg_image_ids()}
+    if needs_undistortion(rec):
+        ctx.progress(0.3, "undistorting images to PINHOLE")
+        out = Path(work_dir) / "undistorted"
+        if out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True)
+        try:
+            pycolmap.undistort_images(str(out), str(model_dir), str(img_root), output_type="COLMAP")
+            rec = pycolmap.Reconstruction(str(out / "sparse"))
+        except Exception as e:  # noqa: BLE001
+            raise PipelineError("CAMERA_MODEL_UNSUPPORTED", f"Undistortion of the COLMAP model failed: {e}") from e
+        img_root = out / "images"
+    scene = rec_to_scene(rec, img_root, names, source="colmap")
+    return orient_and_normalise(scene)

@@ -1,0 +1,445 @@
+"""Structure-from-Motion with pycolmap 4: features -> matching (chosen by input) -> mapping (global GLOMAP by
+default, incremental as fallback) -> undistortion to PINHOLE -> a normalised Scene.
+
+    run_sfm(ingested, out_dir, config, ctx) -> Scene      writes out_dir/sparse/0, out_dir/images, report.json
+    assign_split(scene, eval_split)                        "every-8th" | "none" | "test"
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from worker.context import StageContext, free_cores, write_json
+from worker.errors import Canceled, PipelineError, Warning_
+from worker.scene import Scene
+
+
+@dataclass
+class SfmConfig:
+    feature_max_size: int = 1600  # long side (px) features are extracted at (0: the working copy's size)
+    max_features: int = 8192
+    camera_model: str = "SIMPLE_RADIAL"  # one camera per camera_key (device + resolution + focal)
+    refine_principal_point: str = "auto"  # "auto": when >= 10 images share a camera | "yes" | "no"
+    matcher: str = "auto"  # auto | exhaustive | sequential | retrieval
+    exhaustive_max_images: int = 250  # above this, a retrieval shortlist instead of all pairs
+    sequential_overlap: int = 12
+    retrieval_neighbors: int = 30
+    guided_matching: bool = False
+    mapper: str = "global"  # global | incremental
+    fallback: bool = True  # try the other mapper when registration < fallback_ratio
+    fallback_ratio: float = 0.95
+    warn_ratio: float = 0.8  # SFM_LOW_REGISTRATION warning below
+    fail_ratio: float = 0.4  # SFM_LOW_REGISTRATION failure below
+    min_model_size: int = 3
+    seed: int = 0
+    threads: int = 0  # 0: the context's threads (or the free cores)
+    undistort: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+PRESETS: dict[str, SfmConfig] = {
+    "preview": SfmConfig(feature_max_size=1024, max_features=4096, fallback=False),
+    "balanced": SfmConfig(),
+    "quality": SfmConfig(feature_max_size=2400, max_features=16384, guided_matching=True),
+}
+PRESETS["auto"] = PRESETS["balanced"]
+PRESETS["default"] = PRESETS["balanced"]
+
+
+def assign_split(scene: Scene, eval_split: str) -> None:
+    """Mark held-out views: "every-8th" (of the name-sorted cameras, index % 8 == 0), "none" (all train),
+    "test" (keep the known split; a scene without one gets every-8th)."""
+    if eval_split == "none":
+        for c in scene.cameras:
+            c.split = "train"
+    elif eval_split == "every-8th":
+        for i, c in enumerate(sorted(scene.cameras, key=lambda c: c.name)):
+            c.split = "test" if i % 8 == 0 else "train"
+    elif eval_split == "test":
+        if not scene.test:
+            assign_split(scene, "every-8th")
+    else:
+        raise ValueError(f"unknown eval split {eval_split!r}")
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+class _Canceller:
+    """A pycolmap CancellationToken that a watcher thread trips when the job is canceled."""
+
+    def __init__(self, ctx: StageContext):
+        import pycolmap
+
+        self.ctx = ctx
+        self.token = pycolmap.CancellationToken()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(0.5):
+            if self.ctx.canceled():
+                self.token.cancel()
+                return
+
+    def __enter__(self):
+        self._thread.start()
+        return self.token
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        if self.token.is_cancelled:
+            raise Canceled()
+
+
+def _quiet_logs() -> None:
+    import pycolmap
+
+    try:
+        pycolmap.logging.minloglevel = 1  # warnings and errors only
+        pycolmap.logging.logtostderr = True
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def _threads(config: SfmConfig, ctx: StageContext) -> int:
+    if config.threads > 0:
+        return config.threads
+    return max(1, ctx.threads if ctx.threads and ctx.threads > 1 else free_cores())
+
+
+def _camera_params(model: str, w: int, h: int, f: float) -> str:
+    cx, cy = w / 2.0, h / 2.0
+    if model == "SIMPLE_PINHOLE":
+        return f"{f},{cx},{cy}"
+    if model == "PINHOLE":
+        return f"{f},{f},{cx},{cy}"
+    if model == "SIMPLE_RADIAL":
+        return f"{f},{cx},{cy},0"
+    if model == "RADIAL":
+        return f"{f},{cx},{cy},0,0"
+    if model == "OPENCV":
+        return f"{f},{f},{cx},{cy},0,0,0,0"
+    raise PipelineError("CAMERA_MODEL_UNSUPPORTED", f"camera model {model} is not supported for SfM")
+
+
+# ------------------------------------------------------------------------------------------------ stages
+
+def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageContext, threads: int) -> dict:
+    import numpy as np
+    import pycolmap
+
+    groups: dict[str, list] = {}
+    for im in ingested.images:
+        groups.setdefault(im.camera_key, []).append(im)
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.num_threads = threads
+    opts.use_gpu = False
+    long_side = max(max(im.width, im.height) for im in ingested.images)
+    opts.max_image_size = config.feature_max_size if config.feature_max_size > 0 else long_side
+    opts.sift.max_num_features = config.max_features
+    info = {"cameras": []}
+    done = 0
+    for key, ims in groups.items():
+        ctx.check_cancel()
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = config.camera_model
+        w, h = ims[0].width, ims[0].height
+        priors = [im.focal_prior_px for im in ims if im.focal_prior_px]
+        if priors:
+            reader.camera_params = _camera_params(config.camera_model, w, h, float(np.median(priors)))
+        masks = [im for im in ims if im.mask_path is not None]
+        if masks:
+            reader.mask_path = str(masks[0].mask_path.parent)
+        names = [str(im.path.relative_to(image_root)) for im in ims]
+        with _Canceller(ctx) as token:
+            pycolmap.extract_features(str(db), str(image_root), image_names=names,
+                                      camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                      extraction_options=opts, device=pycolmap.Device.cpu, cancellation_token=token)
+        done += len(ims)
+        info["cameras"].append({"key": key, "images": len(ims), "size": [w, h],
+                                "focal_prior_px": float(np.median(priors)) if priors else None})
+        ctx.progress(0.05 + 0.25 * done / len(ingested.images), f"features: {done}/{len(ingested.images)} images")
+    return info
+
+
+def match(db: Path, ingested, config: SfmConfig, ctx: StageContext, threads: int) -> dict:
+    import pycolmap
+
+    n = len(ingested.images)
+    kind = config.matcher
+    if kind == "auto":
+        if ingested.kind == "video":
+            kind = "sequential"
+        elif n <= config.exhaustive_max_images:
+            kind = "exhaustive"
+        else:
+            kind = "retrieval"
+    mopts = pycolmap.FeatureMatchingOptions()
+    mopts.num_threads = threads
+    mopts.use_gpu = False
+    mopts.guided_matching = config.guided_matching
+    vopts = pycolmap.TwoViewGeometryOptions()
+    vopts.ransac.random_seed = config.seed
+    info: dict[str, Any] = {"matcher": kind}
+    ctx.progress(0.32, f"matching ({kind})")
+    with _Canceller(ctx) as token:
+        if kind == "exhaustive":
+            pycolmap.match_exhaustive(str(db), matching_options=mopts, verification_options=vopts,
+                                      device=pycolmap.Device.cpu, cancellation_token=token)
+        elif kind == "sequential":
+            popts = pycolmap.SequentialPairingOptions()
+            popts.overlap = config.sequential_overlap
+            popts.quadratic_overlap = True
+            popts.num_threads = threads
+            pycolmap.match_sequential(str(db), matching_options=mopts, pairing_options=popts,
+                                      verification_options=vopts, device=pycolmap.Device.cpu,
+                                      cancellation_token=token)
+            # loop closure without a vocabulary tree: retrieval pairs between distant frames
+            from worker.sfm.retrieval import write_pairs
+
+            pairs = Path(db).parent / "pairs_loop.txt"
+            npairs = write_pairs(db, pairs, config.retrieval_neighbors // 3 or 5,
+                                 min_index_gap=config.sequential_overlap)
+            info["loop_pairs"] = npairs
+            if npairs:
+                iopts = pycolmap.ImportedPairingOptions()
+                iopts.match_list_path = str(pairs)
+                pycolmap.match_image_pairs(str(db), matching_options=mopts, pairing_options=iopts,
+                                           verification_options=vopts, device=pycolmap.Device.cpu,
+                                           cancellation_token=token)
+        elif kind == "retrieval":
+            from worker.sfm.retrieval import write_pairs
+
+            pairs = Path(db).parent / "pairs_retrieval.txt"
+            info["pairs"] = write_pairs(db, pairs, config.retrieval_neighbors)
+            iopts = pycolmap.ImportedPairingOptions()
+            iopts.match_list_path = str(pairs)
+            pycolmap.match_image_pairs(str(db), matching_options=mopts, pairing_options=iopts,
+                                       verification_options=vopts, device=pycolmap.Device.cpu,
+                                       cancellation_token=token)
+        else:
+            raise ValueError(f"unknown matcher {kind!r}")
+    dbh = pycolmap.Database.open(str(db))
+    try:
+        info["verified_pairs"] = int(dbh.num_verified_image_pairs())
+        info["matched_pairs"] = int(dbh.num_matched_image_pairs())
+    finally:
+        dbh.close()
+    return info
+
+
+def _refine_pp(config: SfmConfig, ingested) -> bool:
+    if config.refine_principal_point == "yes":
+        return True
+    if config.refine_principal_point == "no":
+        return False
+    counts: dict[str, int] = {}
+    for im in ingested.images:
+        counts[im.camera_key] = counts.get(im.camera_key, 0) + 1
+    return min(counts.values()) >= 10
+
+
+def map_sparse(db: Path, image_root: Path, out: Path, mapper: str, config: SfmConfig, ctx: StageContext,
+               threads: int, refine_pp: bool) -> list:
+    """Reconstructions (largest first) written under out/<k>."""
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    if mapper == "global":
+        from worker.sfm.child import run_in_child
+
+        run_in_child("global", {"db": str(db), "images": str(image_root), "out": str(out), "threads": threads,
+                                "seed": config.seed, "refine_pp": refine_pp,
+                                "min_model_size": config.min_model_size}, ctx)
+    else:
+        import pycolmap
+
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = threads
+        opts.random_seed = config.seed
+        opts.min_model_size = config.min_model_size
+        opts.ba_refine_principal_point = refine_pp
+        with _Canceller(ctx) as token:
+            pycolmap.incremental_mapping(str(db), str(image_root), str(out), options=opts,
+                                         cancellation_token=token)
+    import pycolmap
+
+    recs = []
+    for sub in sorted(out.iterdir()):
+        if sub.is_dir() and (sub / "images.bin").exists():
+            recs.append(pycolmap.Reconstruction(str(sub)))
+    recs.sort(key=lambda r: (-r.num_reg_images(), r.compute_mean_reprojection_error()))
+    return recs
+
+
+def _rec_summary(rec) -> dict[str, Any]:
+    return {"registered": int(rec.num_reg_images()), "points": int(rec.num_points3D()),
+            "mean_reproj_error": float(rec.compute_mean_reprojection_error()),
+            "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0}
+
+
+def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Scene:
+    import pycolmap
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _quiet_logs()
+    pycolmap.set_random_seed(config.seed)
+    threads = _threads(config, ctx)
+    timings: dict[str, float] = {}
+    n = len(ingested.images)
+    report: dict[str, Any] = {"total": n, "registered": 0, "seed": config.seed, "options": config.to_dict(),
+                              "threads": threads, "pycolmap": pycolmap.__version__, "timings": timings,
+                              "input_kind": ingested.kind}
+    if n < 2:
+        raise PipelineError("TOO_FEW_IMAGES", f"{n} image(s) cannot be reconstructed.", details={"images": n})
+    roots = {im.path.parent for im in ingested.images}
+    image_root = roots.pop() if len(roots) == 1 else Path(_common_parent([im.path for im in ingested.images]))
+    db = out_dir / "database.db"
+    for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
+        p.unlink(missing_ok=True)
+    names = {str(im.path.relative_to(image_root)): im.name for im in ingested.images}
+
+    def stage(name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fn()
+        finally:
+            timings[name] = round(time.perf_counter() - t0, 3)
+
+    try:
+        ctx.progress(0.02, "extracting features")
+        report["features"] = stage("features", lambda: extract(db, image_root, ingested, config, ctx, threads))
+        ctx.check_cancel()
+        report["matching"] = stage("matching", lambda: match(db, ingested, config, ctx, threads))
+        report["matcher"] = report["matching"]["matcher"]
+        ctx.check_cancel()
+        refine_pp = _refine_pp(config, ingested)
+        attempts = []
+        mappers = [config.mapper]
+        if config.fallback:
+            mappers.append("incremental" if config.mapper == "global" else "global")
+        best = None
+        best_recs: list = []
+        for k, mapper in enumerate(mappers):
+            ctx.progress(0.5 + 0.15 * k, f"mapping ({mapper})")
+            recs = stage(f"mapping_{mapper}", lambda m=mapper: map_sparse(
+                db, image_root, out_dir / "mapping" / m, m, config, ctx, threads, refine_pp))
+            comp = [_rec_summary(r) for r in recs]
+            attempts.append({"mapper": mapper, "components": comp,
+                             "registered": comp[0]["registered"] if comp else 0})
+            if recs and (best is None or _better(recs[0], best)):
+                best, best_recs = recs[0], recs
+                report["mapper"] = mapper
+            if best is not None and best.num_reg_images() >= config.fallback_ratio * n:
+                break
+        report["mapping"] = attempts
+        if best is None or best.num_reg_images() < 2:
+            raise PipelineError("SFM_NO_RECONSTRUCTION", f"No reconstruction could be made from the {n} images: "
+                                f"{report['matching'].get('verified_pairs', 0)} image pairs matched.",
+                                details={"verified_pairs": report["matching"].get("verified_pairs", 0),
+                                         "total": n})
+        reg_names = {best.images[i].name for i in best.reg_image_ids()}
+        unregistered = sorted(names[k] for k in names if k not in reg_names)
+        ratio = len(reg_names) / n
+        report.update(registered=len(reg_names), ratio=round(ratio, 4), unregistered=unregistered,
+                      mean_reproj_error=float(best.compute_mean_reprojection_error()),
+                      points=int(best.num_points3D()),
+                      components=[r.num_reg_images() for r in best_recs])
+        sparse0 = out_dir / "sparse" / "0"
+        if sparse0.exists():
+            shutil.rmtree(sparse0)
+        sparse0.mkdir(parents=True)
+        best.write_binary(str(sparse0))
+        warnings: list[Warning_] = []
+        if ratio < config.fail_ratio:
+            raise PipelineError("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
+                                f"({ratio:.0%}).", details={"registered": len(reg_names), "total": n,
+                                                            "ratio": ratio, "unregistered": unregistered})
+        if ratio < config.warn_ratio:
+            warnings.append(Warning_("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
+                                     f"({ratio:.0%}); the others are left out.",
+                                     details={"registered": len(reg_names), "total": n, "ratio": ratio,
+                                              "unregistered": unregistered}))
+        big = [r.num_reg_images() for r in best_recs if r.num_reg_images() >= config.min_model_size]
+        if len(big) > 1:
+            warnings.append(Warning_("SFM_MULTIPLE_COMPONENTS", f"The photos form {len(big)} separate groups "
+                                     f"(sizes {big}); the largest ({big[0]}) is used.", details={"sizes": big}))
+        ctx.progress(0.85, "undistorting")
+        scene = stage("undistort", lambda: _undistort_to_scene(best, sparse0, image_root, out_dir, names,
+                                                               ingested, ctx, threads))
+        report["bounded"] = scene.bounded
+        report["cameras"] = [{"camera_id": c.camera_id, "model": c.model_name, "width": c.width,
+                              "height": c.height, "params": [float(x) for x in c.params]}
+                             for c in best.cameras.values()]
+        for w in warnings:
+            ctx.warn(w)
+        report["warnings"] = [w.to_dict() for w in warnings]
+        report["timings"]["total"] = round(sum(v for k, v in timings.items() if k != "total"), 3)
+        write_json(out_dir / "report.json", report)
+        shutil.rmtree(out_dir / "mapping", ignore_errors=True)
+        ctx.progress(1.0, f"registered {len(reg_names)}/{n}")
+        return scene
+    except PipelineError as e:
+        report["error"] = e.to_dict()
+        write_json(out_dir / "report.json", report)
+        raise
+    except Canceled:
+        report["error"] = {"code": "CANCELED", "message": "canceled"}
+        write_json(out_dir / "report.json", report)
+        raise
+
+
+def _better(a, b) -> bool:
+    if a.num_reg_images() != b.num_reg_images():
+        return a.num_reg_images() > b.num_reg_images()
+    return a.compute_mean_reprojection_error() < b.compute_mean_reprojection_error()
+
+
+def _common_parent(paths: list[Path]) -> Path:
+    import os
+
+    return Path(os.path.commonpath([str(p.parent) for p in paths]))
+
+
+def _undistort_to_scene(rec, sparse0: Path, image_root: Path, out_dir: Path, names: dict[str, str], ingested,
+                        ctx: StageContext, threads: int) -> Scene:
+    import pycolmap
+
+    from worker.sfm.model import check_camera_models, orient_and_normalise, rec_to_scene
+
+    check_camera_models(rec)
+    tmp = out_dir / "undistorted"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    with _Canceller(ctx) as token:
+        pycolmap.undistort_images(str(tmp), str(sparse0), str(image_root), output_type="COLMAP",
+                                  num_threads=threads, cancellation_token=token)
+    img_out = out_dir / "images"
+    if img_out.exists():
+        shutil.rmtree(img_out)
+    shutil.move(str(tmp / "images"), str(img_out))
+    urec = pycolmap.Reconstruction(str(tmp / "sparse"))
+    shutil.rmtree(out_dir / "undistorted_sparse", ignore_errors=True)
+    shutil.move(str(tmp / "sparse"), str(out_dir / "undistorted_sparse"))
+    shutil.rmtree(tmp, ignore_errors=True)
+    scene = rec_to_scene(urec, img_out, names, source="sfm")
+    return orient_and_normalise(scene)
+
+
+def config_from(preset: str | None = None, **overrides: Any) -> SfmConfig:
+    base = PRESETS.get(preset or "balanced", PRESETS["balanced"])
+    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+
+__all__ = ["PRESETS", "SfmConfig", "assign_split", "config_from", "run_sfm", "field"]

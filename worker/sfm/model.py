@@ -1,0 +1,156 @@
+"""COLMAP reconstruction <-> Scene: PINHOLE cameras, c2w in OpenCV axes, points and colours; the scene
+is oriented (mean camera up -> +z), centred and scaled, with `to_input` mapping back to the model's frame."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from worker.errors import PipelineError
+from worker.scene import Camera, Scene, normalise
+
+FISHEYE_MODELS = {"SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "FOV", "THIN_PRISM_FISHEYE",
+                  "RAD_TAN_THIN_PRISM_FISHEYE"}
+PINHOLE_MODELS = {"PINHOLE", "SIMPLE_PINHOLE"}
+
+
+def check_camera_models(rec) -> None:
+    for cam in rec.cameras.values():
+        name = cam.model_name if hasattr(cam, "model_name") else str(cam.model).split(".")[-1]
+        spherical = getattr(cam, "is_spherical", None)
+        spherical = spherical() if callable(spherical) else bool(spherical)
+        if name in FISHEYE_MODELS or spherical:
+            raise PipelineError("CAMERA_MODEL_UNSUPPORTED", f"Camera {cam.camera_id} uses the {name} model; only "
+                                "perspective cameras (pinhole with radial/tangential distortion) are supported.",
+                                details={"camera_id": cam.camera_id, "model": name})
+
+
+def needs_undistortion(rec) -> bool:
+    return any(c.model_name not in PINHOLE_MODELS for c in rec.cameras.values())
+
+
+def rec_to_scene(rec, image_dir: Path, names: dict[str, str] | None = None,
+                 masks: dict[str, str | None] | None = None, source: str = "sfm") -> Scene:
+    """Scene in the reconstruction's own frame (not yet normalised). `names` maps COLMAP image names to the
+    names reported on cameras (default: the COLMAP name). Cameras must be (SIMPLE_)PINHOLE."""
+    cams: list[Camera] = []
+    for iid in sorted(rec.reg_image_ids(), key=lambda i: rec.images[i].name):
+        im = rec.images[iid]
+        cam = rec.cameras[im.camera_id]
+        p = cam.params
+        if cam.model_name == "SIMPLE_PINHOLE":
+            fx = fy = float(p[0])
+            cx, cy = float(p[1]), float(p[2])
+        elif cam.model_name == "PINHOLE":
+            fx, fy, cx, cy = (float(x) for x in p[:4])
+        else:
+            raise PipelineError("CAMERA_MODEL_UNSUPPORTED", f"camera model {cam.model_name} was not undistorted")
+        w2c = np.eye(4)
+        w2c[:3, :4] = im.cam_from_world().matrix()
+        c2w = np.linalg.inv(w2c)
+        nm = (names or {}).get(im.name, Path(im.name).name)
+        cams.append(Camera(nm, str(Path(image_dir) / im.name), int(cam.width), int(cam.height), fx, fy, cx, cy,
+                           c2w.tolist(), "train", (masks or {}).get(im.name)))
+    if rec.num_points3D():
+        pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64)
+        cols = np.array([p.color for p in rec.points3D.values()], dtype=np.uint8)
+    else:
+        pts, cols = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    return Scene(cameras=cams, points=pts.astype(np.float32), colors=cols, source=source)
+
+
+def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -0.999999:
+        axis = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def is_bounded(scene: Scene) -> bool:
+    """An object inside the cameras' ring: optical axes converge on a point that the cameras surround."""
+    c2ws = np.stack([c.c2w_np for c in scene.cameras])
+    centres, dirs = c2ws[:, :3, 3], c2ws[:, :3, 2]
+    if len(centres) < 3:
+        return False
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for o, d in zip(centres, dirs, strict=True):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    try:
+        focus = np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return False
+    to_f = focus - centres
+    dist = np.linalg.norm(to_f, axis=1)
+    cosang = np.sum(to_f * dirs, axis=1) / np.maximum(dist, 1e-12)
+    spread = np.linalg.norm(centres - centres.mean(0), axis=1).mean()
+    # looking at the focus (within ~25°) and spread around it (not a forward-facing capture)
+    return bool(np.median(cosang) > np.cos(np.radians(25)) and spread > 0.35 * np.median(dist))
+
+
+def orient_and_normalise(scene: Scene, bounded: bool | None = None) -> Scene:
+    """Rotate so the cameras' mean up (-y in OpenCV axes) is +z, then `normalise`; to_input maps back."""
+    if not scene.cameras:
+        raise PipelineError("SFM_NO_RECONSTRUCTION", "no registered cameras")
+    scene.bounded = is_bounded(scene) if bounded is None else bounded
+    ups = np.stack([-c.c2w_np[:3, 1] for c in scene.cameras])
+    up = ups.mean(0)
+    R = _rot_a_to_b(up, np.array([0.0, 0.0, 1.0])) if np.linalg.norm(up) > 1e-6 else np.eye(3)
+    M = np.eye(4)
+    M[:3, :3] = R
+    for c in scene.cameras:
+        c.c2w = (M @ c.c2w_np).tolist()
+    if len(scene.points):
+        scene.points = (scene.points.astype(np.float64) @ R.T).astype(np.float32)
+    base = np.asarray(scene.to_input, dtype=np.float64)
+    scene.to_input = np.eye(4)
+    normalise(scene)
+    # normalised -> rotated (normalise's inverse) -> model frame (inverse rotation) -> whatever was before
+    scene.to_input = base @ np.linalg.inv(M) @ scene.to_input
+    return scene
+
+
+def validate_scene(scene: Scene, what: str) -> None:
+    """POSES_INVALID unless poses are finite, proper rotations, distinct, and every image is present."""
+    if len(scene.cameras) == 0:
+        raise PipelineError("POSES_INVALID", f"{what}: no cameras.")
+    bad: list[str] = []
+    missing: list[str] = []
+    for c in scene.cameras:
+        m = c.c2w_np
+        R = m[:3, :3]
+        if (m.shape != (4, 4) or not np.all(np.isfinite(m)) or abs(np.linalg.det(R) - 1) > 1e-3
+                or np.abs(R.T @ R - np.eye(3)).max() > 1e-3):
+            bad.append(c.name)
+        if not all(np.isfinite([c.fx, c.fy, c.cx, c.cy])) or c.fx <= 0 or c.fy <= 0 or c.width <= 0:
+            bad.append(c.name)
+        if not Path(c.image_path).is_file():
+            missing.append(c.name)
+    if bad:
+        raise PipelineError("POSES_INVALID", f"{what}: {len(bad)} camera(s) have non-finite or non-rigid poses "
+                            "or intrinsics.", details={"cameras": sorted(set(bad))[:50]})
+    if missing:
+        raise PipelineError("POSES_INVALID", f"{what}: {len(missing)} image(s) named in the pose file are missing.",
+                            details={"missing": missing[:50]})
+    centres = np.stack([c.c2w_np[:3, 3] for c in scene.cameras])
+    ext = np.linalg.norm(centres - centres.mean(0), axis=1).max()
+    if len(centres) > 1:
+        d = np.linalg.norm(centres[:, None] - centres[None], axis=2) + np.eye(len(centres)) * 1e9
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        R_i, R_j = scene.cameras[i].c2w_np[:3, :3], scene.cameras[j].c2w_np[:3, :3]
+        same_rot = np.abs(R_i - R_j).max() < 1e-6
+        if ext <= 1e-9 or (d[i, j] <= 1e-9 * max(ext, 1e-9) and same_rot):
+            raise PipelineError("POSES_INVALID", f"{what}: cameras are not distinct "
+                                f"({scene.cameras[i].name} and {scene.cameras[j].name} have the same pose).",
+                                details={"cameras": [scene.cameras[i].name, scene.cameras[j].name]})
