@@ -1,0 +1,1 @@
+"""Benchmarks (speed/accuracy suites) behind `photofield bench`."""
