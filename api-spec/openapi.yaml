@@ -1,0 +1,573 @@
+openapi: 3.1.0
+info:
+  title: Photofield API
+  version: 1.0.0
+  description: |
+    Photos to 3D. Upload images to a scene, run jobs (Structure-from-Motion, Gaussian splatting, NeRF),
+    follow them live, download artifacts and render views. All `/api/v1` endpoints need
+    `Authorization: Bearer <token>` (tokens: `photofield token create NAME`). Errors are RFC 9457
+    `application/problem+json` documents with a stable `code`. Another owner's ids answer 404.
+servers:
+  - url: /
+security:
+  - bearer: []
+tags:
+  - name: scenes
+  - name: uploads
+  - name: jobs
+  - name: artifacts
+  - name: operations
+paths:
+  /healthz:
+    get:
+      tags: [operations]
+      summary: Liveness
+      operationId: healthz
+      security: []
+      responses:
+        "200": {description: Alive, content: {application/json: {schema: {$ref: "#/components/schemas/Health"}}}}
+  /readyz:
+    get:
+      tags: [operations]
+      summary: Readiness (database and queue reachable)
+      operationId: readyz
+      security: []
+      responses:
+        "200": {description: Ready, content: {application/json: {schema: {$ref: "#/components/schemas/Health"}}}}
+        "503": {$ref: "#/components/responses/Problem"}
+  /metrics:
+    get:
+      tags: [operations]
+      summary: Prometheus metrics
+      operationId: metrics
+      security: []
+      responses:
+        "200": {description: Prometheus text format, content: {text/plain: {schema: {type: string}}}}
+  /api/v1/info:
+    get:
+      tags: [operations]
+      summary: Versions, devices, capacity, the caller's identity
+      operationId: getInfo
+      responses:
+        "200": {description: Info, content: {application/json: {schema: {$ref: "#/components/schemas/Info"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+  /api/v1/options:
+    get:
+      tags: [operations]
+      summary: Every job option per method, with type, default, range and help (clients render forms from it)
+      operationId: getOptions
+      responses:
+        "200": {description: Options, content: {application/json: {schema: {$ref: "#/components/schemas/Options"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+  /api/v1/workers:
+    get:
+      tags: [operations]
+      summary: Workers with pool, device, current job and heartbeat age (operators only)
+      operationId: listWorkers
+      responses:
+        "200": {description: Workers, content: {application/json: {schema: {$ref: "#/components/schemas/WorkerList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+  /api/v1/queue:
+    get:
+      tags: [operations]
+      summary: Queue depth per pool (operators only)
+      operationId: getQueue
+      responses:
+        "200": {description: Queue, content: {application/json: {schema: {$ref: "#/components/schemas/Queue"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes:
+    post:
+      tags: [scenes]
+      summary: Create a scene
+      operationId: createScene
+      requestBody:
+        required: false
+        content: {application/json: {schema: {$ref: "#/components/schemas/SceneCreate"}}}
+      responses:
+        "201": {description: Created, content: {application/json: {schema: {$ref: "#/components/schemas/Scene"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+    get:
+      tags: [scenes]
+      summary: List the caller's scenes, newest first
+      operationId: listScenes
+      parameters:
+        - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 500, default: 100}}
+        - {name: offset, in: query, schema: {type: integer, minimum: 0, default: 0}}
+      responses:
+        "200": {description: Scenes, content: {application/json: {schema: {$ref: "#/components/schemas/SceneList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes/{scene_id}:
+    parameters: [{$ref: "#/components/parameters/SceneId"}]
+    get:
+      tags: [scenes]
+      summary: A scene with its images
+      operationId: getScene
+      responses:
+        "200": {description: Scene, content: {application/json: {schema: {$ref: "#/components/schemas/SceneDetail"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+    delete:
+      tags: [scenes]
+      summary: Delete a scene, its images and its jobs (running jobs are canceled first)
+      operationId: deleteScene
+      responses:
+        "204": {description: Deleted}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes/{scene_id}/images:
+    parameters: [{$ref: "#/components/parameters/SceneId"}]
+    post:
+      tags: [uploads]
+      summary: Upload images (many files per request, field `files`; a zip is expanded)
+      description: Each file is content-sniffed and decoded; the answer says per file whether it was accepted and why not.
+      operationId: uploadImages
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [files]
+              properties:
+                files: {type: array, items: {type: string, format: binary}}
+      responses:
+        "200": {description: Per-file results, content: {application/json: {schema: {$ref: "#/components/schemas/UploadResult"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "507": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes/{scene_id}/uploads:
+    parameters: [{$ref: "#/components/parameters/SceneId"}]
+    post:
+      tags: [uploads]
+      summary: Start a chunked, resumable upload of one large file (init → parts → commit)
+      operationId: createUpload
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/UploadCreate"}}}
+      responses:
+        "201": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "507": {$ref: "#/components/responses/Problem"}
+  /api/v1/uploads/{upload_id}:
+    parameters: [{$ref: "#/components/parameters/UploadId"}]
+    get:
+      tags: [uploads]
+      summary: Which parts have arrived (to resume)
+      operationId: getUpload
+      responses:
+        "200": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/uploads/{upload_id}/parts/{part}:
+    parameters:
+      - {$ref: "#/components/parameters/UploadId"}
+      - {name: part, in: path, required: true, schema: {type: integer, minimum: 0, maximum: 100000}}
+    put:
+      tags: [uploads]
+      summary: Send one part (raw bytes); re-sending a part replaces it
+      operationId: putUploadPart
+      requestBody:
+        required: true
+        content: {application/octet-stream: {schema: {type: string, format: binary}}}
+      responses:
+        "200": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "507": {$ref: "#/components/responses/Problem"}
+  /api/v1/uploads/{upload_id}/commit:
+    parameters: [{$ref: "#/components/parameters/UploadId"}]
+    post:
+      tags: [uploads]
+      summary: Assemble the parts and ingest the file as if uploaded in one request
+      operationId: commitUpload
+      responses:
+        "200": {description: Per-file results, content: {application/json: {schema: {$ref: "#/components/schemas/UploadResult"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes/{scene_id}/jobs:
+    parameters: [{$ref: "#/components/parameters/SceneId"}]
+    post:
+      tags: [jobs]
+      summary: Start a job on the scene
+      operationId: createJob
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/JobCreate"}}}
+      responses:
+        "201": {description: Queued, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs:
+    get:
+      tags: [jobs]
+      summary: List the caller's jobs (operators see all), newest first
+      operationId: listJobs
+      parameters:
+        - {name: scene_id, in: query, schema: {type: string}}
+        - {name: state, in: query, schema: {$ref: "#/components/schemas/JobState"}}
+        - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 500, default: 100}}
+        - {name: offset, in: query, schema: {type: integer, minimum: 0, default: 0}}
+      responses:
+        "200": {description: Jobs, content: {application/json: {schema: {$ref: "#/components/schemas/JobList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [jobs]
+      summary: A job's state, stage, progress, ETA, metrics and error
+      operationId: getJob
+      responses:
+        "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+    delete:
+      tags: [jobs]
+      summary: Delete a finished job and its artifacts
+      operationId: deleteJob
+      responses:
+        "204": {description: Deleted}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/cancel:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [jobs]
+      summary: Request cancellation (cooperative stop, then SIGTERM, then SIGKILL)
+      operationId: cancelJob
+      responses:
+        "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/retry:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [jobs]
+      summary: Re-queue a failed or canceled job (resumes from its last checkpoint)
+      operationId: retryJob
+      responses:
+        "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/events:
+    parameters:
+      - {$ref: "#/components/parameters/JobId"}
+      - {name: Last-Event-ID, in: header, schema: {type: string}}
+    get:
+      tags: [jobs]
+      summary: Server-sent events of the job (state, stage, progress, warning, log); resumes after Last-Event-ID
+      operationId: jobEvents
+      responses:
+        "200": {description: SSE stream, content: {text/event-stream: {schema: {type: string}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/log:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [jobs]
+      summary: The job's log as text
+      operationId: jobLog
+      responses:
+        "200": {description: Log, content: {text/plain: {schema: {type: string}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/artifacts:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [artifacts]
+      summary: The job's downloadable files
+      operationId: listArtifacts
+      responses:
+        "200": {description: Artifacts, content: {application/json: {schema: {$ref: "#/components/schemas/ArtifactList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/artifacts/{name}:
+    parameters:
+      - {$ref: "#/components/parameters/JobId"}
+      - {name: name, in: path, required: true, schema: {type: string}}
+    get:
+      tags: [artifacts]
+      summary: Download one artifact (Range requests supported)
+      operationId: getArtifact
+      responses:
+        "200": {description: The file, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
+        "206": {description: Partial content, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "416": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/render:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [artifacts]
+      summary: Render one view of the job's latest checkpoint as JPEG
+      operationId: renderView
+      parameters:
+        - {name: pose, in: query, required: true, description: "16 comma-separated numbers, camera-to-world row-major, OpenCV axes, in the scene's normalised frame; or 'train:N' for the N-th camera", schema: {type: string}}
+        - {name: w, in: query, schema: {type: integer, minimum: 16, maximum: 1920, default: 320}}
+        - {name: h, in: query, schema: {type: integer, minimum: 16, maximum: 1920, default: 240}}
+        - {name: fov, in: query, schema: {type: number, minimum: 5, maximum: 150, default: 50}, description: "vertical field of view, degrees"}
+      responses:
+        "200": {description: JPEG frame, content: {image/jpeg: {schema: {type: string, format: binary}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+components:
+  securitySchemes:
+    bearer: {type: http, scheme: bearer}
+  parameters:
+    SceneId: {name: scene_id, in: path, required: true, schema: {type: string}}
+    JobId: {name: job_id, in: path, required: true, schema: {type: string}}
+    UploadId: {name: upload_id, in: path, required: true, schema: {type: string}}
+  responses:
+    Problem:
+      description: An error (RFC 9457)
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+  schemas:
+    Problem:
+      type: object
+      required: [type, title, status, code]
+      properties:
+        type: {type: string}
+        title: {type: string}
+        status: {type: integer}
+        detail: {type: string}
+        code: {type: string, description: "stable machine code, e.g. UNAUTHORIZED, NOT_FOUND, UPLOAD_INVALID, DISK_FULL"}
+        hint: {type: string}
+        errors: {type: array, items: {type: object}}
+    Health:
+      type: object
+      required: [status]
+      properties:
+        status: {type: string}
+        checks: {type: object, additionalProperties: {type: string}}
+    Info:
+      type: object
+      required: [version, owner, devices, queue_backend, database]
+      properties:
+        version: {type: string}
+        owner: {type: object, properties: {id: {type: string}, name: {type: string}, role: {type: string}}}
+        devices: {type: array, items: {type: string}}
+        queue_backend: {type: string}
+        database: {type: string}
+        methods: {type: array, items: {type: string}}
+        versions: {type: object, additionalProperties: {type: string}}
+        capacity: {type: object, additionalProperties: true}
+        limits: {type: object, additionalProperties: true}
+    Option:
+      type: object
+      required: [name, type]
+      properties:
+        name: {type: string}
+        type: {type: string, enum: [int, float, string, bool, choice]}
+        default: {}
+        min: {type: [number, "null"]}
+        max: {type: [number, "null"]}
+        choices: {type: [array, "null"], items: {type: string}}
+        help: {type: string}
+    MethodOptions:
+      type: object
+      required: [method, presets, options]
+      properties:
+        method: {type: string}
+        presets: {type: array, items: {type: object, properties: {name: {type: string}, help: {type: string}, typical: {type: object, additionalProperties: true}}}}
+        options: {type: array, items: {$ref: "#/components/schemas/Option"}}
+    Options:
+      type: object
+      required: [methods]
+      properties:
+        methods: {type: array, items: {$ref: "#/components/schemas/MethodOptions"}}
+    SceneCreate:
+      type: object
+      properties:
+        name: {type: string, maxLength: 200}
+    Scene:
+      type: object
+      required: [id, name, created_at, n_images, bytes]
+      properties:
+        id: {type: string}
+        name: {type: string}
+        created_at: {type: string, format: date-time}
+        n_images: {type: integer}
+        bytes: {type: integer}
+    SceneDetail:
+      allOf:
+        - $ref: "#/components/schemas/Scene"
+        - type: object
+          required: [images]
+          properties:
+            images: {type: array, items: {$ref: "#/components/schemas/Image"}}
+            warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
+    SceneList:
+      type: object
+      required: [items, total]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Scene"}}
+        total: {type: integer}
+    Image:
+      type: object
+      required: [id, name, sha256, width, height, bytes]
+      properties:
+        id: {type: string}
+        name: {type: string}
+        sha256: {type: string}
+        width: {type: integer}
+        height: {type: integer}
+        bytes: {type: integer}
+        format: {type: string}
+    FileResult:
+      type: object
+      required: [name, accepted]
+      properties:
+        name: {type: string}
+        accepted: {type: boolean}
+        code: {type: [string, "null"]}
+        reason: {type: [string, "null"]}
+        image: {oneOf: [{$ref: "#/components/schemas/Image"}, {type: "null"}]}
+    Warning:
+      type: object
+      required: [code, message]
+      properties:
+        code: {type: string}
+        message: {type: string}
+        hint: {type: string}
+        severity: {type: string}
+        details: {type: object, additionalProperties: true}
+    UploadResult:
+      type: object
+      required: [files, accepted, rejected, warnings]
+      properties:
+        files: {type: array, items: {$ref: "#/components/schemas/FileResult"}}
+        accepted: {type: integer}
+        rejected: {type: integer}
+        warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
+    UploadCreate:
+      type: object
+      required: [name, size]
+      properties:
+        name: {type: string, maxLength: 255}
+        size: {type: integer, minimum: 1}
+        part_size: {type: integer, minimum: 65536, maximum: 67108864}
+    UploadSession:
+      type: object
+      required: [id, scene_id, name, size, part_size, parts_received, complete]
+      properties:
+        id: {type: string}
+        scene_id: {type: string}
+        name: {type: string}
+        size: {type: integer}
+        part_size: {type: integer}
+        parts_total: {type: integer}
+        parts_received: {type: array, items: {type: integer}}
+        bytes_received: {type: integer}
+        complete: {type: boolean}
+    JobState: {type: string, enum: [queued, running, succeeded, failed, canceled]}
+    JobCreate:
+      type: object
+      required: [method]
+      properties:
+        method: {type: string, enum: [sfm, gaussians, nerf]}
+        preset: {type: string, default: balanced}
+        options: {type: object, additionalProperties: true}
+    JobError:
+      type: object
+      required: [code, message]
+      properties:
+        code: {type: string}
+        message: {type: string}
+        hint: {type: string}
+        details: {type: object, additionalProperties: true}
+    Job:
+      type: object
+      required: [id, scene_id, method, preset, state, progress, attempts, created_at]
+      properties:
+        id: {type: string}
+        scene_id: {type: string}
+        method: {type: string}
+        preset: {type: string}
+        options: {type: object, additionalProperties: true}
+        state: {$ref: "#/components/schemas/JobState"}
+        stage: {type: [string, "null"]}
+        progress: {type: number, minimum: 0, maximum: 1}
+        eta_seconds: {type: [number, "null"]}
+        attempts: {type: integer}
+        cancel_requested: {type: boolean}
+        worker_id: {type: [string, "null"]}
+        created_at: {type: string, format: date-time}
+        started_at: {type: [string, "null"], format: date-time}
+        finished_at: {type: [string, "null"], format: date-time}
+        metrics: {type: object, additionalProperties: true}
+        warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
+        error: {oneOf: [{$ref: "#/components/schemas/JobError"}, {type: "null"}]}
+    JobList:
+      type: object
+      required: [items, total]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Job"}}
+        total: {type: integer}
+    Artifact:
+      type: object
+      required: [name, bytes, media_type]
+      properties:
+        name: {type: string}
+        bytes: {type: integer}
+        media_type: {type: string}
+        kind: {type: string, description: "model | splat | mesh | onnx | cameras | points | report | render"}
+    ArtifactList:
+      type: object
+      required: [items]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Artifact"}}
+    Worker:
+      type: object
+      required: [id, pool, state, heartbeat_age_seconds]
+      properties:
+        id: {type: string}
+        pool: {type: string}
+        host: {type: string}
+        pid: {type: integer}
+        device: {type: string}
+        state: {type: string}
+        current_job: {type: [string, "null"]}
+        heartbeat_age_seconds: {type: number}
+    WorkerList:
+      type: object
+      required: [items]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Worker"}}
+    Queue:
+      type: object
+      required: [pools]
+      properties:
+        backend: {type: string}
+        pools: {type: object, additionalProperties: {type: object, properties: {queued: {type: integer}, running: {type: integer}}}}

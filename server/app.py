@@ -1,0 +1,93 @@
+"""The FastAPI application: API under /api/v1, operations at the root, the web client at /."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from server import problems
+from server.auth import FailedAuthLimiter
+from worker.settings import REPO_ROOT, Settings, get_settings
+from worker.storage import Storage
+from worker.store import Database
+
+API = "/api/v1"
+WEB_DIST = REPO_ROOT / "web" / "dist"
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    db: Database
+    storage: Storage
+    auth_limiter: FailedAuthLimiter
+    renderers: dict = field(default_factory=dict)  # job id -> (checkpoint stamp, renderer)
+
+
+def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAPI:
+    settings = settings or get_settings()
+    settings.ensure_dirs()
+    db = Database(settings.db_url)
+    if migrate:
+        db.migrate()
+    app = FastAPI(title="Photofield API", version="1.0.0", docs_url="/api/docs", redoc_url=None,
+                  openapi_url="/api/openapi.json")
+    app.state.pf = AppState(settings, db, Storage(settings.data_dir),
+                            FailedAuthLimiter(settings.limits.failed_auth_per_minute))
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
+                           allow_headers=["*"])
+    app.add_exception_handler(problems.Problem, problems.on_problem)
+    app.add_exception_handler(StarletteHTTPException, problems.on_http)
+    app.add_exception_handler(RequestValidationError, problems.on_validation)
+    app.add_exception_handler(Exception, problems.on_unhandled)
+
+    from server.routes import jobs, ops, scenes, stream
+
+    app.include_router(ops.root)
+    app.include_router(ops.router, prefix=API)
+    app.include_router(scenes.router, prefix=API)
+    app.include_router(jobs.router, prefix=API)
+    app.include_router(stream.router, prefix=API)
+    _mount_web(app)
+    return app
+
+
+def _mount_web(app: FastAPI) -> None:
+    index = WEB_DIST / "index.html"
+    if (WEB_DIST / "assets").is_dir():
+        app.mount("/assets", StaticFiles(directory=WEB_DIST / "assets"), name="assets")
+
+    @app.get("/", include_in_schema=False)
+    def web_index():
+        if index.exists():
+            return FileResponse(index)
+        return HTMLResponse(_FALLBACK_PAGE)
+
+    @app.get("/{path:path}", include_in_schema=False)
+    def web_files(path: str):
+        # Files at the root of web/dist (favicon etc.); everything else is the single-page app.
+        if path.startswith(("api/", "healthz", "readyz", "metrics")):
+            raise StarletteHTTPException(404, "Not found")
+        candidate = (WEB_DIST / path).resolve()
+        if candidate.is_file() and candidate.is_relative_to(WEB_DIST.resolve()):
+            return FileResponse(candidate)
+        if index.exists():
+            return FileResponse(index)
+        raise StarletteHTTPException(404, "Not found")
+
+
+_FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>Photofield</title></head>
+<body><h1>Photofield</h1><p>The web client is not built. Run <code>make web</code> (or <code>make serve</code>).
+The API lives under <a href="/api/docs">/api/v1</a>.</p></body></html>"""
+
+
+def static_root() -> Path:
+    return WEB_DIST

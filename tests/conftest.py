@@ -1,0 +1,147 @@
+"""Shared fixtures: real SQLite files, real subprocesses, real datasets (read through PHOTOFIELD_DATASETS)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def datasets_dir() -> Path:
+    return Path(os.environ.get("PHOTOFIELD_DATASETS", REPO.parent / "shared" / "datasets")).resolve()
+
+
+@pytest.fixture(scope="session")
+def datasets() -> Path:
+    d = datasets_dir()
+    if not d.is_dir():
+        pytest.fail(f"datasets not found at {d}: set PHOTOFIELD_DATASETS")
+    return d
+
+
+@pytest.fixture
+def settings(tmp_path):
+    from worker.settings import Settings
+
+    s = Settings(data_dir=tmp_path / "data", lease_seconds=4.0, heartbeat_seconds=0.5, reaper_seconds=0.5,
+                 cancel_grace_seconds=2.0)
+    s.ensure_dirs()
+    return s
+
+
+@pytest.fixture
+def app(settings):
+    from server.app import create_app
+
+    return create_app(settings)
+
+
+@pytest.fixture
+def client(app):
+    from fastapi.testclient import TestClient
+
+    with TestClient(app) as c:
+        yield c
+
+
+@pytest.fixture
+def make_token(app):
+    from server.auth import create_token
+
+    def make(owner: str = "alice", role: str | None = None) -> str:
+        return create_token(app.state.pf.db, owner, role=role)
+
+    return make
+
+
+@pytest.fixture
+def auth(make_token):
+    return {"Authorization": f"Bearer {make_token('alice')}"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LiveServer:
+    url: str
+    token: str
+    data_dir: Path
+    proc: subprocess.Popen
+    env: dict
+
+    def cli(self, *args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "server.cli", *args], env=self.env, capture_output=True,
+                              text=True, timeout=120, cwd=REPO)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+
+
+def start_server(data_dir: Path, extra_env: dict | None = None, workers: int = 1) -> LiveServer:
+    port = free_port()
+    env = {**os.environ, "PHOTOFIELD_DATA_DIR": str(data_dir), "PHOTOFIELD_LEASE_SECONDS": "6",
+           "PHOTOFIELD_HEARTBEAT_SECONDS": "1", "PHOTOFIELD_REAPER_SECONDS": "1",
+           "PHOTOFIELD_CANCEL_GRACE_SECONDS": "2", **(extra_env or {})}
+    log = open(data_dir.parent / f"server-{port}.log", "ab")
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--workers",
+                             str(workers)], env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited: {(data_dir.parent / f'server-{port}.log').read_text()[-3000:]}")
+        time.sleep(0.3)
+    else:
+        raise RuntimeError("server did not answer /healthz within 60 s")
+    srv = LiveServer(url, "", data_dir, proc, env)
+    out = srv.cli("token", "create", "alice")
+    assert out.returncode == 0, out.stderr
+    srv.token = out.stdout.strip().splitlines()[-1]
+    return srv
+
+
+@pytest.fixture
+def live_server(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    srv = start_server(data)
+    yield srv
+    srv.stop()
+
+
+def wait_job(client_get, job_id: str, timeout: float = 600, states=("succeeded", "failed", "canceled")) -> dict:
+    deadline = time.monotonic() + timeout
+    job = {}
+    while time.monotonic() < deadline:
+        job = client_get(f"/api/v1/jobs/{job_id}").json()
+        if job["state"] in states:
+            return job
+        time.sleep(0.5)
+    raise AssertionError(f"job {job_id} still {job.get('state')} after {timeout}s: {job}")

@@ -1,0 +1,242 @@
+"""A worker process: pulls "run job J" messages, claims J in the job table, runs it in a child process
+group, heartbeats its lease, relays cancel (cooperative → SIGTERM → SIGKILL) and records the outcome.
+Every worker also runs the reaper, so a lost worker's jobs come back as long as any worker lives."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from sqlalchemy import select
+
+from worker.context import pick_device
+from worker.runtime import jobs, queue
+from worker.settings import Settings
+from worker.storage import Storage
+from worker.store import Artifact, Database, Job, WorkerRow, utcnow
+
+log = logging.getLogger("photofield.worker")
+
+# Artifacts a job offers for download: name -> (path under the job dir, media type, kind).
+ARTIFACTS = {
+    "report.json": ("report.json", "application/json", "report"),
+    "metrics.json": ("eval/metrics.json", "application/json", "report"),
+    "sfm_report.json": ("sfm/report.json", "application/json", "report"),
+    "sparse.zip": ("exports/sparse.zip", "application/zip", "model"),
+    "cameras.json": ("exports/cameras.json", "application/json", "cameras"),
+    "points.ply": ("exports/points.ply", "application/octet-stream", "points"),
+    "splat.ply": ("exports/splat.ply", "application/octet-stream", "splat"),
+    "scene.splat": ("exports/scene.splat", "application/octet-stream", "splat"),
+    "scene.spz": ("exports/scene.spz", "application/octet-stream", "splat"),
+    "mesh.glb": ("exports/mesh.glb", "model/gltf-binary", "mesh"),
+    "mesh.ply": ("exports/mesh.ply", "application/octet-stream", "mesh"),
+    "mesh.obj": ("exports/mesh.obj", "text/plain", "mesh"),
+    "field.onnx": ("exports/field.onnx", "application/octet-stream", "onnx"),
+    "log.txt": ("log.txt", "text/plain", "report"),
+}
+
+
+def register_artifacts(db: Database, job_id: str, job_dir: Path) -> None:
+    with db.session() as s:
+        s.query(Artifact).filter(Artifact.job_id == job_id).delete()
+        for name, (rel, media, kind) in ARTIFACTS.items():
+            p = job_dir / rel
+            if p.is_file():
+                s.add(Artifact(job_id=job_id, name=name, relpath=rel, bytes=p.stat().st_size,
+                               media_type=media, kind=kind))
+
+
+class Worker:
+    def __init__(self, settings: Settings, pools: tuple[str, ...] = ("cpu", "gpu"), concurrency: int = 1):
+        self.settings = settings
+        self.pools = pools
+        self.concurrency = max(1, concurrency)
+        self.db = Database(settings.db_url)
+        self.storage = Storage(settings.data_dir)
+        self.id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.device = pick_device(settings.device)
+        self.stop = threading.Event()
+        self.running: dict[str, threading.Thread] = {}
+        self.lock = threading.Lock()
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    def run(self) -> None:
+        self.settings.ensure_dirs()
+        self._register()
+        signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
+        signal.signal(signal.SIGINT, lambda *_: self.stop.set())
+        last_reap = 0.0
+        last_beat = 0.0
+        try:
+            while not self.stop.is_set():
+                now = time.monotonic()
+                if now - last_beat >= self.settings.heartbeat_seconds:
+                    self._beat()
+                    last_beat = now
+                if now - last_reap >= self.settings.reaper_seconds:
+                    self.reap()
+                    last_reap = now
+                if not self._take_one():
+                    self.stop.wait(0.5)
+        finally:
+            for t in list(self.running.values()):
+                t.join(timeout=self.settings.cancel_grace_seconds * 2 + 5)
+            with self.db.session() as s:
+                row = s.get(WorkerRow, self.id)
+                if row:
+                    row.state, row.current_job = "stopped", None
+
+    def reap(self) -> None:
+        try:
+            for job_id, pool in jobs.reap(self.db, self.settings.max_attempts):
+                queue.enqueue(self.settings.queue, pool, job_id)
+        except Exception:
+            log.exception("reaper failed")
+
+    def _register(self) -> None:
+        with self.db.session() as s:
+            s.merge(WorkerRow(id=self.id, pool=",".join(self.pools), host=socket.gethostname(), pid=os.getpid(),
+                              device=self.device, state="idle", heartbeat_at=utcnow(), started_at=utcnow()))
+
+    def _beat(self) -> None:
+        with self.db.session() as s:
+            row = s.get(WorkerRow, self.id)
+            if row is None:
+                return
+            row.heartbeat_at = utcnow()
+            busy = list(self.running)
+            row.state = "busy" if busy else "idle"
+            row.current_job = busy[0] if busy else None
+
+    def _take_one(self) -> bool:
+        with self.lock:
+            if len(self.running) >= self.concurrency:
+                return False
+        order = self.pools if self.device == "cuda" else tuple(reversed(self.pools))
+        for pool in order:
+            job_id = queue.dequeue(self.settings.queue, pool)
+            if job_id is None:
+                continue
+            job = jobs.claim(self.db, job_id, self.id, self.settings.lease_seconds)
+            if job is None:
+                continue  # canceled meanwhile, or another worker had it (duplicate message)
+            t = threading.Thread(target=self._supervise, args=(job_id,), name=f"job-{job_id}", daemon=True)
+            with self.lock:
+                self.running[job_id] = t
+            t.start()
+            return True
+        return False
+
+    # -- one job ------------------------------------------------------------------------------------
+    def _supervise(self, job_id: str) -> None:
+        try:
+            self._run_child(job_id)
+        except Exception:
+            log.exception("supervising %s failed", job_id)
+        finally:
+            with self.lock:
+                self.running.pop(job_id, None)
+
+    def _run_child(self, job_id: str) -> None:
+        job_dir = self.storage.job_dir(job_id)
+        job_dir.mkdir(parents=True, exist_ok=True)
+        (job_dir / "result.json").unlink(missing_ok=True)
+        env = dict(os.environ)
+        env.update({
+            "PHOTOFIELD_DATA_DIR": str(self.settings.data_dir.resolve()),
+            "PHOTOFIELD_DATABASE_URL": self.settings.db_url,
+            "PHOTOFIELD_QUEUE_URL": self.settings.queue,
+            "OMP_WAIT_POLICY": env.get("OMP_WAIT_POLICY", "PASSIVE"),
+        })
+        logf = open(job_dir / "log.txt", "ab")
+        proc = subprocess.Popen([sys.executable, "-m", "worker.runtime.child", job_id], stdout=logf,
+                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        cancel_at: float | None = None
+        term_at: float | None = None
+        grace = self.settings.cancel_grace_seconds
+        last_beat = 0.0
+        while proc.poll() is None:
+            now = time.monotonic()
+            if now - last_beat >= self.settings.heartbeat_seconds:
+                last_beat = now
+                try:
+                    ours, cancel = jobs.heartbeat(self.db, job_id, self.id, self.settings.lease_seconds)
+                except Exception:
+                    log.exception("heartbeat failed")
+                    ours, cancel = True, False
+                if not ours:
+                    cancel = True  # the reaper gave the job away: stop working on it
+                if cancel and cancel_at is None:
+                    cancel_at = now
+            if cancel_at is not None and term_at is None and now - cancel_at > grace:
+                _signal_group(proc.pid, signal.SIGTERM)
+                term_at = now
+            if term_at is not None and now - term_at > grace:
+                _signal_group(proc.pid, signal.SIGKILL)
+            if self.stop.is_set() and cancel_at is None:
+                # Worker shutting down: stop the child; the job's lease runs out and another worker resumes.
+                _signal_group(proc.pid, signal.SIGTERM)
+                cancel_at = now - grace
+                term_at = now
+            time.sleep(0.2)
+        _signal_group(proc.pid, signal.SIGKILL)  # anything the child left behind in its group
+        logf.close()
+        if self.stop.is_set() and cancel_at is not None and not self._cancel_requested(job_id):
+            return  # leave the job to the reaper (resumable)
+        result = _read_result(job_dir)
+        if result is None:
+            if cancel_at is not None:
+                result = {"state": "canceled", "error": {"code": "CANCELED", "message": "Canceled on request.",
+                                                         "hint": ""}}
+            elif proc.returncode == -signal.SIGKILL:
+                result = {"state": "failed", "error": {
+                    "code": "OUT_OF_MEMORY", "message": "The job's process was killed (out of memory).",
+                    "hint": "Use a smaller preset or a lower resolution.",
+                    "details": {"budget_bytes": self.settings.job_memory_bytes}}}
+            else:
+                result = {"state": "failed", "error": {
+                    "code": "INTERNAL", "message": f"The job's process exited with {proc.returncode}.",
+                    "hint": "See the job's log."}}
+        if result["state"] == "canceled":
+            _clean_partial(job_dir)
+        register_artifacts(self.db, job_id, job_dir)
+        jobs.finish(self.db, job_id, self.id, result["state"], error=result.get("error"),
+                    metrics=result.get("metrics"))
+
+    def _cancel_requested(self, job_id: str) -> bool:
+        with self.db.session() as s:
+            return bool(s.execute(select(Job.cancel_requested).where(Job.id == job_id)).scalar_one_or_none())
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _read_result(job_dir: Path) -> dict | None:
+    p = job_dir / "result.json"
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _clean_partial(job_dir: Path) -> None:
+    """A canceled job keeps its report and log, not half-written exports or temporary files."""
+    import shutil
+
+    for sub in ("exports", "ingest", "tmp"):
+        shutil.rmtree(job_dir / sub, ignore_errors=True)
+    for f in job_dir.rglob("*.tmp"):
+        f.unlink(missing_ok=True)

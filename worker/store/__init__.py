@@ -1,0 +1,18 @@
+"""The job store (SQLAlchemy 2): the source of truth for owners, scenes, jobs, events and workers."""
+
+from worker.store.db import Database, utcnow
+from worker.store.models import (
+    Artifact,
+    Base,
+    Image,
+    Job,
+    JobEvent,
+    Owner,
+    Scene,
+    Token,
+    Upload,
+    WorkerRow,
+)
+
+__all__ = ["Database", "utcnow", "Base", "Owner", "Token", "Scene", "Image", "Job", "JobEvent", "Artifact",
+           "WorkerRow", "Upload"]
