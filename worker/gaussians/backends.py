@@ -147,7 +147,8 @@ class _NativeRaster(torch.autograd.Function):
         image, final_t, last, offsets, ids = ext.rasterize_forward(
             means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), depths.detach(), extents,
             background.detach(), width, height)
-        ctx.save_for_backward(means2d, conics, colors, opacities, background, offsets, ids, final_t, last)
+        ctx.save_for_backward(means2d, conics, colors, opacities, extents, background, offsets, ids, final_t,
+                              last)
         ctx.size = (width, height)
         ctx.stats = stats
         if stats is not None:
@@ -158,11 +159,11 @@ class _NativeRaster(torch.autograd.Function):
     def backward(ctx, grad_image):
         from worker.gaussians import _ext
 
-        means2d, conics, colors, opacities, background, offsets, ids, final_t, last = ctx.saved_tensors
+        means2d, conics, colors, opacities, extents, background, offsets, ids, final_t, last = ctx.saved_tensors
         w, h = ctx.size
         g_m, g_c, g_col, g_o, g_bg, g_abs = _ext.load().rasterize_backward(
-            means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), background.detach(), offsets,
-            ids, final_t, last, grad_image, w, h)
+            means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), extents, background.detach(),
+            offsets, ids, final_t, last, grad_image, w, h)
         if ctx.stats is not None:
             ctx.stats["absgrad"] = g_abs
         return g_m, g_c, g_col, g_o, g_bg, None, None, None, None, None

@@ -124,6 +124,50 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
 
 }  // namespace
 
+// 8-wide float vectors (GCC/Clang vector extensions: AVX2 with -march=native/-mavx2, SSE pairs otherwise).
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+static inline v8f splat(float x) { return v8f{x, x, x, x, x, x, x, x}; }
+static inline v8i splati(int32_t x) { return v8i{x, x, x, x, x, x, x, x}; }
+static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
+static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
+static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
+static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
+static inline v8f vabs(v8f a) { return (v8f)((v8i)a & splati(0x7fffffff)); }
+
+// exp for x <= 0 (same polynomial as fast_exp)
+static inline v8f vexp(v8f x) {
+  x = vmax(x, splat(-87.0f));
+  const v8f y = x * 1.44269504088896341f + 0.5f;
+  const v8i fi = __builtin_convertvector(y + 128.0f, v8i) - 128;  // floor (argument is positive)
+  const v8f fn = __builtin_convertvector(fi, v8f);
+  const v8f r = x - fn * 0.693359375f + fn * 2.12194440e-4f;
+  v8f p = splat(1.9875691500e-4f);
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  return p * (v8f)((fi + 127) << 23);
+}
+
+constexpr int NV = NPIX / 8;  // vectors per tile: row r, half h -> 2 r + h
+
+// rows [r0, r1] and halves [h0, h1] of the tile that the gaussian's box may touch (0.5 px margin)
+static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int y0, int& r0, int& r1, int& h0,
+                             int& h1) {
+  const float lo_y = my - ey - 0.5f - static_cast<float>(y0) - 0.5f;
+  const float hi_y = my + ey + 0.5f - static_cast<float>(y0) - 0.5f;
+  r0 = std::max(0, static_cast<int>(std::ceil(lo_y)));
+  r1 = std::min(TILE - 1, static_cast<int>(std::floor(hi_y)));
+  const float lo_x = mx - ex - 0.5f - static_cast<float>(x0) - 0.5f;
+  const float hi_x = mx + ex + 0.5f - static_cast<float>(x0) - 0.5f;
+  h0 = lo_x > 7.0f ? 1 : 0;
+  h1 = hi_x < 8.0f ? 0 : 1;
+  return r0 <= r1 && h0 <= h1 && hi_x >= 0.f && lo_x <= 15.f;
+}
+
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
 // tile offsets [T+1], ids [M].
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
@@ -142,6 +186,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   const float* cn = conics.data_ptr<float>();
   const float* col = colors.data_ptr<float>();
   const float* op = opacities.data_ptr<float>();
+  const float* ext = extents.data_ptr<float>();
   const float* bg = background.data_ptr<float>();
   const int32_t* off = bins.offsets.data_ptr<int32_t>();
   const int32_t* ids = bins.ids.data_ptr<int32_t>();
@@ -153,51 +198,65 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
 
 #pragma omp parallel for schedule(dynamic, 1)
   for (int tile = 0; tile < ntiles; ++tile) {
-    alignas(64) float px[NPIX], py[NPIX], T[NPIX], cr[NPIX], cg[NPIX], cb[NPIX], act[NPIX], lk[NPIX];
+    v8f T[NV], CR[NV], CG[NV], CB[NV], LK[NV];
+    v8i ACT[NV];
     const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-    for (int p = 0; p < NPIX; ++p) {
-      px[p] = static_cast<float>(x0 + p % TILE) + 0.5f;
-      py[p] = static_cast<float>(y0 + p / TILE) + 0.5f;
-      T[p] = 1.f; cr[p] = cg[p] = cb[p] = 0.f;
-      act[p] = (x0 + p % TILE < W && y0 + p / TILE < H) ? 1.f : 0.f;
-      lk[p] = -1.f;
+    const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
+    const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
+    int n_active = 0;
+    for (int v = 0; v < NV; ++v) {
+      T[v] = splat(1.f); CR[v] = CG[v] = CB[v] = splat(0.f); LK[v] = splat(-1.f);
+      const int y = y0 + v / 2;
+      const v8f xs = pxh[v & 1] - 0.5f;
+      ACT[v] = (xs < static_cast<float>(W)) & splati(y < H ? -1 : 0);
+      n_active -= hsumi(ACT[v]);
     }
     const int s = off[tile], e = off[tile + 1];
-    for (int k = s; k < e; ++k) {
+    for (int k = s; k < e && n_active > 0; ++k) {
       const int g = ids[k];
       const float mx = m[2 * g], my = m[2 * g + 1];
+      int r0, r1, h0, h1;
+      if (!tile_span(mx, my, ext[2 * g], ext[2 * g + 1], x0, y0, r0, r1, h0, h1)) continue;
       const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
       const float o = op[g];
       const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
-      const float kf = static_cast<float>(k - s);
-      float any = 0.f;
-#pragma omp simd reduction(+ : any)
-      for (int p = 0; p < NPIX; ++p) {
-        const float dx = px[p] - mx, dy = py[p] - my;
-        const float power = -0.5f * (a * dx * dx + c * dy * dy) - b * dx * dy;
-        const float alpha = std::min(ALPHA_MAX, o * fast_exp(std::min(power, 0.f)));
-        const bool valid = (power <= 0.f) && (alpha >= ALPHA_MIN) && (act[p] > 0.f);
-        const float next_t = T[p] * (1.f - alpha);
-        const bool term = valid && (next_t <= T_MIN);
-        const bool contrib = valid && !term;
-        const float w = contrib ? alpha * T[p] : 0.f;
-        cr[p] += w * r; cg[p] += w * gg; cb[p] += w * bb;
-        T[p] = contrib ? next_t : T[p];
-        lk[p] = contrib ? kf : lk[p];
-        act[p] = term ? 0.f : act[p];
-        any += act[p];
+      const v8f kf = splat(static_cast<float>(k - s));
+      v8i dead = splati(0);
+      for (int row = r0; row <= r1; ++row) {
+        const float dy = static_cast<float>(y0 + row) + 0.5f - my;
+        const float cdy = -0.5f * c * dy * dy;
+        for (int h = h0; h <= h1; ++h) {
+          const int v = 2 * row + h;
+          const v8f dx = pxh[h] - mx;
+          const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
+          const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp(vmin(power, splat(0.f))));
+          const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
+          const v8f next_t = T[v] * (1.f - alpha);
+          const v8i term = valid & (next_t <= T_MIN);
+          const v8i contrib = valid & ~term;
+          const v8f w = contrib ? alpha * T[v] : splat(0.f);
+          CR[v] += w * r; CG[v] += w * gg; CB[v] += w * bb;
+          T[v] = contrib ? next_t : T[v];
+          LK[v] = contrib ? kf : LK[v];
+          ACT[v] = ACT[v] & ~term;
+          dead -= term;
+        }
       }
-      if (any == 0.f) break;
+      n_active -= hsumi(dead);
     }
-    for (int p = 0; p < NPIX; ++p) {
-      const int x = x0 + p % TILE, y = y0 + p / TILE;
-      if (x >= W || y >= H) continue;
-      const int pix = y * W + x;
-      img[3 * pix] = cr[p] + T[p] * bg[0];
-      img[3 * pix + 1] = cg[p] + T[p] * bg[1];
-      img[3 * pix + 2] = cb[p] + T[p] * bg[2];
-      ft[pix] = T[p];
-      lst[pix] = s + static_cast<int>(lk[p]);
+    for (int v = 0; v < NV; ++v) {
+      const int y = y0 + v / 2;
+      if (y >= H) continue;
+      for (int l = 0; l < 8; ++l) {
+        const int x = x0 + 8 * (v & 1) + l;
+        if (x >= W) continue;
+        const int pix = y * W + x;
+        img[3 * pix] = CR[v][l] + T[v][l] * bg[0];
+        img[3 * pix + 1] = CG[v][l] + T[v][l] * bg[1];
+        img[3 * pix + 2] = CB[v][l] + T[v][l] * bg[2];
+        ft[pix] = T[v][l];
+        lst[pix] = s + static_cast<int>(LK[v][l]);
+      }
     }
   }
   return {image, final_t, last, bins.offsets, bins.ids};
@@ -206,12 +265,12 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
 // Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3],
 // and the per-gaussian sum over pixels of |dL/dmean2d| (AbsGS-style densification statistic) [N].
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
-                                              torch::Tensor opacities, torch::Tensor background,
-                                              torch::Tensor offsets, torch::Tensor ids, torch::Tensor final_t,
-                                              torch::Tensor last, torch::Tensor grad_image, int64_t width,
-                                              int64_t height) {
+                                              torch::Tensor opacities, torch::Tensor extents,
+                                              torch::Tensor background, torch::Tensor offsets, torch::Tensor ids,
+                                              torch::Tensor final_t, torch::Tensor last, torch::Tensor grad_image,
+                                              int64_t width, int64_t height) {
   means2d = means2d.contiguous(); conics = conics.contiguous(); colors = colors.contiguous();
-  opacities = opacities.contiguous(); background = background.contiguous();
+  opacities = opacities.contiguous(); background = background.contiguous(); extents = extents.contiguous();
   grad_image = grad_image.contiguous().to(torch::kFloat32);
   const int W = static_cast<int>(width), H = static_cast<int>(height);
   const int64_t n = means2d.size(0);
@@ -226,6 +285,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const float* cn = conics.data_ptr<float>();
   const float* col = colors.data_ptr<float>();
   const float* op = opacities.data_ptr<float>();
+  const float* ext = extents.data_ptr<float>();
   const float* bg = background.data_ptr<float>();
   const int32_t* off = offsets.data_ptr<int32_t>();
   const int32_t* idp = ids.data_ptr<int32_t>();
@@ -240,80 +300,80 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     double* gb = gbg.data() + 3 * t;
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < ntiles; ++tile) {
-      const int s = off[tile], e = off[tile + 1];
-      if (e <= s) {
-        // background only: dL/dbg = T (=1) * dL/dC
-        const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-        for (int p = 0; p < NPIX; ++p) {
-          const int x = x0 + p % TILE, y = y0 + p / TILE;
-          if (x >= W || y >= H) continue;
-          const int pix = y * W + x;
-          for (int ch = 0; ch < 3; ++ch) gb[ch] += ft[pix] * gi[3 * pix + ch];
-        }
-        continue;
-      }
-      alignas(64) float px[NPIX], py[NPIX], T[NPIX], Tf[NPIX], sr[NPIX], sg[NPIX], sb[NPIX], dr[NPIX],
-          dg[NPIX], db[NPIX], lk[NPIX], bgdot[NPIX];
+      const int s = off[tile];
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
+      v8f T[NV], SR[NV], SG[NV], SB[NV], DR[NV], DG[NV], DB[NV], LK[NV], BGD[NV];
       int kmax = s - 1;
-      for (int p = 0; p < NPIX; ++p) {
-        const int x = x0 + p % TILE, y = y0 + p / TILE;
-        px[p] = static_cast<float>(x) + 0.5f;
-        py[p] = static_cast<float>(y) + 0.5f;
-        sr[p] = sg[p] = sb[p] = 0.f;
-        if (x >= W || y >= H) {
-          T[p] = Tf[p] = 1.f; dr[p] = dg[p] = db[p] = 0.f; lk[p] = -1.f; bgdot[p] = 0.f;
-          continue;
+      for (int v = 0; v < NV; ++v) {
+        SR[v] = SG[v] = SB[v] = splat(0.f);
+        const int y = y0 + v / 2;
+        for (int l = 0; l < 8; ++l) {
+          const int x = x0 + 8 * (v & 1) + l;
+          if (x >= W || y >= H) {
+            T[v][l] = 1.f; DR[v][l] = DG[v][l] = DB[v][l] = 0.f; LK[v][l] = -1.f; BGD[v][l] = 0.f;
+            continue;
+          }
+          const int pix = y * W + x;
+          const float tf = ft[pix];
+          const float d0 = gi[3 * pix], d1 = gi[3 * pix + 1], d2 = gi[3 * pix + 2];
+          T[v][l] = tf; DR[v][l] = d0; DG[v][l] = d1; DB[v][l] = d2;
+          LK[v][l] = static_cast<float>(lst[pix] - s);
+          BGD[v][l] = tf * (bg[0] * d0 + bg[1] * d1 + bg[2] * d2);
+          kmax = std::max(kmax, lst[pix]);
+          gb[0] += tf * d0; gb[1] += tf * d1; gb[2] += tf * d2;
         }
-        const int pix = y * W + x;
-        T[p] = Tf[p] = ft[pix];
-        dr[p] = gi[3 * pix]; dg[p] = gi[3 * pix + 1]; db[p] = gi[3 * pix + 2];
-        lk[p] = static_cast<float>(lst[pix] - s);
-        bgdot[p] = Tf[p] * (bg[0] * dr[p] + bg[1] * dg[p] + bg[2] * db[p]);
-        kmax = std::max(kmax, lst[pix]);
-        for (int ch = 0; ch < 3; ++ch) gb[ch] += ft[pix] * gi[3 * pix + ch];
       }
+      const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
+      const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
       for (int k = kmax; k >= s; --k) {
         const int g = idp[k];
         const float mx = m[2 * g], my = m[2 * g + 1];
+        int r0, r1, h0, h1;
+        if (!tile_span(mx, my, ext[2 * g], ext[2 * g + 1], x0, y0, r0, r1, h0, h1)) continue;
         const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
         const float o = op[g];
         const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
-        const float kf = static_cast<float>(k - s);
-        float s_mx = 0.f, s_my = 0.f, s_a = 0.f, s_b = 0.f, s_c = 0.f, s_o = 0.f, s_r = 0.f, s_g = 0.f,
-              s_bb = 0.f, s_abs = 0.f;
-#pragma omp simd reduction(+ : s_mx, s_my, s_a, s_b, s_c, s_o, s_r, s_g, s_bb, s_abs)
-        for (int p = 0; p < NPIX; ++p) {
-          const float dx = px[p] - mx, dy = py[p] - my;
-          const float power = -0.5f * (a * dx * dx + c * dy * dy) - b * dx * dy;
-          const float ex = fast_exp(std::min(power, 0.f));
-          const float raw = o * ex;
-          const float alpha = std::min(ALPHA_MAX, raw);
-          const bool valid = (power <= 0.f) && (alpha >= ALPHA_MIN) && (kf <= lk[p]);
-          const float one_m = 1.f - alpha;
-          const float tb = valid ? T[p] / one_m : T[p];  // transmittance in front of this gaussian
-          const float w = valid ? alpha * tb : 0.f;
-          s_r += w * dr[p]; s_g += w * dg[p]; s_bb += w * db[p];
-          const float dl_dalpha = valid ? tb * ((r - sr[p]) * dr[p] + (gg - sg[p]) * dg[p] + (bb - sb[p]) * db[p]) -
-                                              bgdot[p] / one_m
-                                        : 0.f;
-          sr[p] = valid ? alpha * r + one_m * sr[p] : sr[p];
-          sg[p] = valid ? alpha * gg + one_m * sg[p] : sg[p];
-          sb[p] = valid ? alpha * bb + one_m * sb[p] : sb[p];
-          T[p] = tb;
-          const bool live = valid && (raw <= ALPHA_MAX);
-          const float dpow = live ? alpha * dl_dalpha : 0.f;
-          s_o += live ? ex * dl_dalpha : 0.f;
-          const float gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
-          s_mx += gmx; s_my += gmy;
-          s_abs += std::fabs(gmx) + std::fabs(gmy);
-          s_a += -0.5f * dpow * dx * dx;
-          s_b += -dpow * dx * dy;
-          s_c += -0.5f * dpow * dy * dy;
+        const v8f kf = splat(static_cast<float>(k - s));
+        v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
+            s_g = s_mx, s_bb = s_mx, s_abs = s_mx;
+        const v8f zero = splat(0.f);
+        for (int row = r0; row <= r1; ++row) {
+          const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
+          const v8f dy = splat(dyf);
+          const float cdy = -0.5f * c * dyf * dyf;
+          for (int hh = h0; hh <= h1; ++hh) {
+            const int v = 2 * row + hh;
+            const v8f dx = pxh[hh] - mx;
+            const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
+            const v8f ex = vexp(vmin(power, zero));
+            const v8f raw = o * ex;
+            const v8f alpha = vmin(splat(ALPHA_MAX), raw);
+            const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
+            const v8f one_m = 1.f - alpha;
+            const v8f tb = valid ? T[v] / one_m : T[v];
+            const v8f w = valid ? alpha * tb : zero;
+            s_r += w * DR[v]; s_g += w * DG[v]; s_bb += w * DB[v];
+            const v8f dla = tb * ((r - SR[v]) * DR[v] + (gg - SG[v]) * DG[v] + (bb - SB[v]) * DB[v]) -
+                            BGD[v] / one_m;
+            const v8f dl_dalpha = valid ? dla : zero;
+            SR[v] = valid ? alpha * r + one_m * SR[v] : SR[v];
+            SG[v] = valid ? alpha * gg + one_m * SG[v] : SG[v];
+            SB[v] = valid ? alpha * bb + one_m * SB[v] : SB[v];
+            T[v] = tb;
+            const v8i live = valid & (raw <= ALPHA_MAX);
+            const v8f dpow = live ? alpha * dl_dalpha : zero;
+            s_o += live ? ex * dl_dalpha : zero;
+            const v8f gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
+            s_mx += gmx; s_my += gmy;
+            s_abs += vabs(gmx) + vabs(gmy);
+            s_a += -0.5f * dpow * dx * dx;
+            s_b += -dpow * dx * dy;
+            s_c += -0.5f * dpow * dy * dy;
+          }
         }
         float* q = G + static_cast<size_t>(g) * NG;
-        q[0] += s_mx; q[1] += s_my; q[2] += s_a; q[3] += s_b; q[4] += s_c; q[5] += s_o;
-        q[6] += s_r; q[7] += s_g; q[8] += s_bb; q[9] += s_abs;
+        q[0] += hsum(s_mx); q[1] += hsum(s_my); q[2] += hsum(s_a); q[3] += hsum(s_b); q[4] += hsum(s_c);
+        q[5] += hsum(s_o); q[6] += hsum(s_r); q[7] += hsum(s_g); q[8] += hsum(s_bb); q[9] += hsum(s_abs);
       }
     }
   }
