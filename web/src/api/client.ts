@@ -106,7 +106,7 @@ export async function getRaw(path: string, init?: RequestInit): Promise<Response
 }
 
 export function artifactUrl(jobId: string, name: string): string {
-  return `/api/v1/jobs/${encodeURIComponent(jobId)}/artifacts/${encodeURIComponent(name)}`;
+  return `/api/v1/jobs/${encodeURIComponent(jobId)}/artifacts/${name.split("/").map(encodeURIComponent).join("/")}`;
 }
 
 /** ws(s)://host/api/v1/jobs/{id}/stream?access_token=… (WebSocket cannot send headers). */

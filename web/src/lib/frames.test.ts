@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { LatestFrameScheduler, type FrameRequest } from "./frames";
+import { LatestFrameScheduler, frameSize, type FrameRequest } from "./frames";
 
 const P = (v: number) => Array(16).fill(v);
 
@@ -50,5 +50,16 @@ describe("LatestFrameScheduler", () => {
     s.request(P(2), 8, 8, 50);
     s.fail();
     expect(sent.map((r) => r.pose[0])).toEqual([1, 2]);
+  });
+});
+
+describe("frameSize", () => {
+  it("is small while moving and sharper when still, keeping the aspect", () => {
+    expect(frameSize(800, 600, 1, true)).toEqual({ w: 320, h: 240 });
+    expect(frameSize(800, 600, 2, false)).toEqual({ w: 960, h: 720 });
+    expect(frameSize(360, 480, 1, true)).toEqual({ w: 240, h: 320 });
+    const f = frameSize(4, 3, 1, false);
+    expect(f.w).toBeGreaterThanOrEqual(16);
+    expect(f.h).toBeGreaterThanOrEqual(16);
   });
 });

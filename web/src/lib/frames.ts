@@ -78,3 +78,19 @@ export class LatestFrameScheduler {
     }
   }
 }
+
+const LOW_MAX_W = 320;
+const FULL_MAX_W = 960;
+
+/** Frame size for a view of cssW×cssH CSS pixels: small while the camera moves, sharp when still. */
+export function frameSize(cssW: number, cssH: number, dpr: number, moving: boolean): { w: number; h: number } {
+  const aspect = cssW > 0 && cssH > 0 ? cssW / cssH : 4 / 3;
+  const limit = moving ? LOW_MAX_W : FULL_MAX_W;
+  // The longer side is capped at `limit`.
+  let long = Math.min(limit, Math.max(cssW, cssH) * (moving ? 1 : dpr));
+  long = Math.max(16, Math.round(long));
+  const w = aspect >= 1 ? long : Math.round(long * aspect);
+  const hh = aspect >= 1 ? Math.round(long / aspect) : long;
+  return { w: Math.max(16, Math.min(1920, w)), h: Math.max(16, Math.min(1920, hh)) };
+}
+

@@ -1,0 +1,93 @@
+// Client-side 3D: Spark for Gaussian splats, three.js for meshes. Loaded on demand (large modules).
+import * as THREE from "three";
+import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import { cameraPosition, type OrbitState } from "./orbit";
+
+export function webglAvailable(): boolean {
+  try {
+    const c = document.createElement("canvas");
+    return !!c.getContext("webgl2");
+  } catch {
+    return false;
+  }
+}
+
+export interface View3D {
+  dispose(): void;
+}
+
+function setup(container: HTMLElement, orbit: OrbitState, antialias: boolean) {
+  const renderer = new THREE.WebGLRenderer({ antialias });
+  renderer.setPixelRatio(Math.min(2, window.devicePixelRatio || 1));
+  const canvas = renderer.domElement;
+  canvas.tabIndex = 0;
+  canvas.setAttribute("aria-label", "3D view. Drag to orbit, right-drag to pan, wheel to zoom; arrow keys pan.");
+  container.append(canvas);
+  const scene = new THREE.Scene();
+  scene.background = new THREE.Color(0x111111);
+  const camera = new THREE.PerspectiveCamera(orbit.fov, 4 / 3, 0.01, 1000);
+  camera.up.set(...orbit.up);
+  camera.position.set(...cameraPosition(orbit));
+  const controls = new OrbitControls(camera, canvas);
+  controls.target.set(...orbit.target);
+  controls.enableDamping = true;
+  controls.listenToKeyEvents(canvas);
+  controls.update();
+  const resize = () => {
+    const r = container.getBoundingClientRect();
+    const w = Math.max(1, r.width);
+    const h = Math.max(1, r.height);
+    renderer.setSize(w, h, false);
+    camera.aspect = w / h;
+    camera.updateProjectionMatrix();
+  };
+  const ro = new ResizeObserver(resize);
+  ro.observe(container);
+  resize();
+  renderer.setAnimationLoop(() => {
+    controls.update();
+    renderer.render(scene, camera);
+  });
+  const dispose = () => {
+    renderer.setAnimationLoop(null);
+    ro.disconnect();
+    controls.dispose();
+    renderer.dispose();
+    canvas.remove();
+  };
+  return { renderer, scene, camera, dispose };
+}
+
+export async function splatView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState): Promise<View3D> {
+  const { SparkRenderer, SplatMesh, SplatFileType } = await import("@sparkjsdev/spark");
+  const v = setup(container, orbit, false);
+  const spark = new SparkRenderer({ renderer: v.renderer });
+  v.scene.add(spark);
+  const mesh = new SplatMesh({ fileBytes: new Uint8Array(bytes), fileType: SplatFileType.SPLAT, fileName: "scene.splat" });
+  v.scene.add(mesh);
+  await mesh.initialized;
+  return {
+    dispose() {
+      mesh.dispose();
+      v.dispose();
+    },
+  };
+}
+
+export async function meshView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState): Promise<View3D> {
+  const { GLTFLoader } = await import("three/examples/jsm/loaders/GLTFLoader.js");
+  const v = setup(container, orbit, true);
+  v.scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.2));
+  const dir = new THREE.DirectionalLight(0xffffff, 1.5);
+  dir.position.set(...cameraPosition(orbit));
+  v.scene.add(dir);
+  const gltf = await new GLTFLoader().parseAsync(bytes, "");
+  gltf.scene.traverse((o) => {
+    const m = o as THREE.Mesh;
+    if (m.isMesh && m.material && !(m.material as THREE.MeshStandardMaterial).map && !m.geometry.getAttribute("color")) {
+      (m.material as THREE.MeshStandardMaterial).side = THREE.DoubleSide;
+    }
+  });
+  v.scene.add(gltf.scene);
+  return { dispose: v.dispose };
+}

@@ -1,0 +1,142 @@
+import { api, getRaw, ok, type Job } from "../api/client";
+import { lineChart } from "../lib/chart";
+import { clear, h } from "../lib/dom";
+import { MODEL_BYTES_KEYS, TRAIN_SECONDS_KEYS, curveOf, formatBytes, formatDuration, formatTime, pickNumber } from "../lib/format";
+import { errorBox, progressCell, psnrOf, stateBadge } from "../lib/jobUi";
+import { TERMINAL, watchJob } from "../lib/liveJob";
+import { go } from "../main";
+
+const MAX_LOG = 200_000;
+
+export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => void> {
+  let job = await ok(api.GET("/api/v1/jobs/{job_id}", { params: { path: { job_id: id } } }));
+  let alive = true;
+
+  const title = h("h1", {});
+  const conn = h("small", { class: "muted", "data-testid": "connection" });
+  const head = h("div", { class: "card" });
+  const actions = h("div", { class: "row" });
+  const errorSlot = h("div");
+  const curve = h("div", { "data-testid": "psnr-curve" });
+  const metrics = h("div");
+  const warnings = h("div");
+  const log = h("pre", { class: "log", "data-testid": "log", tabindex: 0, "aria-label": "Job log" });
+  const actionMsg = h("p", { role: "alert", class: "error" });
+  root.append(
+    title, conn, head, errorSlot, actions, actionMsg,
+    h("div", { class: "grid2" },
+      h("section", { class: "card" }, h("h2", {}, "Held-out PSNR over time"), curve),
+      h("section", { class: "card" }, h("h2", {}, "Metrics"), metrics)),
+    warnings,
+    h("section", { class: "card" }, h("h2", {}, "Log"), log),
+  );
+
+  const act = async (what: "cancel" | "retry" | "delete") => {
+    actionMsg.textContent = "";
+    try {
+      if (what === "delete") {
+        if (!confirm("Delete this job and its artifacts?")) return;
+        await ok(api.DELETE("/api/v1/jobs/{job_id}", { params: { path: { job_id: id } } }));
+        go("/jobs");
+        return;
+      }
+      const path = what === "cancel" ? "/api/v1/jobs/{job_id}/cancel" : "/api/v1/jobs/{job_id}/retry";
+      const j = await ok(api.POST(path, { params: { path: { job_id: id } } }));
+      render(j);
+      if (what === "retry") startWatch();
+    } catch (err) {
+      const e = err as { code?: string; message: string };
+      actionMsg.textContent = [e.code, e.message].filter(Boolean).join(": ");
+    }
+  };
+
+  const render = (j: Job) => {
+    job = j;
+    title.textContent = `${j.method} · ${j.preset}`;
+    clear(head);
+    head.append(
+      h("div", { class: "row", style: "align-items:center" }, stateBadge(j.state), h("span", { "data-testid": "stage" }, j.stage ?? ""), j.cancel_requested && !TERMINAL.has(j.state) ? h("span", { class: "warn" }, "cancel requested") : null),
+      h("div", { style: "margin:8px 0" }, progressCell(j)),
+      h("dl", { class: "kv" },
+        h("dt", {}, "Job"), h("dd", {}, h("code", {}, j.id)),
+        h("dt", {}, "Scene"), h("dd", {}, h("a", { href: `#/compare/${j.scene_id}` }, h("code", {}, j.scene_id))),
+        h("dt", {}, "Attempts"), h("dd", {}, String(j.attempts)),
+        h("dt", {}, "Worker"), h("dd", {}, j.worker_id ?? "–"),
+        h("dt", {}, "Created"), h("dd", {}, formatTime(j.created_at)),
+        h("dt", {}, "Started"), h("dd", {}, formatTime(j.started_at)),
+        h("dt", {}, "Finished"), h("dd", {}, formatTime(j.finished_at))),
+    );
+    clear(errorSlot);
+    const eb = errorBox(j);
+    if (eb) errorSlot.append(eb);
+    clear(actions);
+    if (!TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "cancel", onclick: () => void act("cancel"), disabled: !!j.cancel_requested }, "Cancel"));
+    if (j.state === "failed" || j.state === "canceled") actions.append(h("button", { type: "button", class: "primary", "data-testid": "retry", onclick: () => void act("retry") }, "Retry"));
+    if (j.state === "succeeded" || j.state === "running") actions.append(h("a", { class: "button primary", href: `#/view/${j.id}`, "data-testid": "open-viewer" }, "Open viewer"));
+    if (TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "delete", onclick: () => void act("delete") }, "Delete"));
+    actions.append(h("a", { class: "button", href: `#/compare/${j.scene_id}` }, "Compare jobs of this scene"));
+
+    const pts = curveOf(j.metrics as Record<string, unknown>).map((p) => ({ x: p.t, y: p.psnr }));
+    clear(curve);
+    if (pts.length) curve.append(lineChart(pts, { xLabel: "seconds", yLabel: "PSNR (dB)", formatX: (v) => formatDuration(v) }));
+    else curve.append(h("p", { class: "muted" }, j.method === "sfm" ? "Structure-from-Motion jobs do not train a model." : "No held-out evaluations yet."));
+
+    const m = (j.metrics ?? {}) as Record<string, unknown>;
+    clear(metrics);
+    const rows: [string, string][] = [];
+    const psnr = psnrOf(j);
+    if (psnr !== null) rows.push(["PSNR", `${psnr.toFixed(2)} dB`]);
+    const ts = pickNumber(m, TRAIN_SECONDS_KEYS);
+    if (ts !== null) rows.push(["Train time", formatDuration(ts)]);
+    const mb = pickNumber(m, MODEL_BYTES_KEYS);
+    if (mb !== null) rows.push(["Model size", formatBytes(mb)]);
+    for (const [k, v] of Object.entries(m)) {
+      if (k === "curve" || typeof v === "object") continue;
+      if (["psnr", ...TRAIN_SECONDS_KEYS, ...MODEL_BYTES_KEYS].includes(k)) continue;
+      rows.push([k, typeof v === "number" ? String(Number(v.toPrecision(6))) : String(v)]);
+    }
+    metrics.append(rows.length ? h("dl", { class: "kv" }, rows.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)])) : h("p", { class: "muted" }, "No metrics yet."));
+
+    clear(warnings);
+    if (j.warnings?.length)
+      warnings.append(h("section", { class: "card" }, h("h2", {}, "Warnings"),
+        h("ul", {}, j.warnings.map((w) => h("li", { class: "warn" }, h("strong", {}, w.code), ": ", w.message, w.hint ? h("div", { class: "help" }, w.hint) : null)))));
+  };
+
+  const appendLog = (line: string) => {
+    const atBottom = log.scrollTop + log.clientHeight >= log.scrollHeight - 4;
+    log.textContent = (log.textContent + line + (line.endsWith("\n") ? "" : "\n")).slice(-MAX_LOG);
+    if (atBottom) log.scrollTop = log.scrollHeight;
+  };
+  const loadLog = async () => {
+    try {
+      const text = await (await getRaw(`/api/v1/jobs/${encodeURIComponent(id)}/log`)).text();
+      if (!alive) return;
+      log.textContent = text.slice(-MAX_LOG) || "(empty)";
+      log.scrollTop = log.scrollHeight;
+    } catch (err) {
+      log.textContent = `Log unavailable: ${(err as Error).message}`;
+    }
+  };
+
+  let stop: () => void = () => {};
+  const startWatch = () => {
+    stop();
+    stop = watchJob(job, {
+      onJob: (j) => alive && render(j),
+      onLog: appendLog,
+      onConnection: (c) => {
+        conn.textContent = c === "live" ? "● live" : c === "done" ? "" : c;
+        if (c === "done") void loadLog();
+      },
+    });
+  };
+
+  render(job);
+  await loadLog();
+  startWatch();
+  return () => {
+    alive = false;
+    stop();
+  };
+}
