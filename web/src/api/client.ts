@@ -73,7 +73,7 @@ const auth: Middleware = {
   },
 };
 
-export const api = createClient<paths>({ baseUrl: location.origin });
+export const api = createClient<paths>({ baseUrl: typeof location !== "undefined" ? location.origin : "" });
 api.use(auth);
 
 /** Unwraps an openapi-fetch result, throwing ApiError on an error status. */
@@ -114,4 +114,16 @@ export function streamUrl(jobId: string): string {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const t = getToken() ?? "";
   return `${proto}//${location.host}/api/v1/jobs/${encodeURIComponent(jobId)}/stream?access_token=${encodeURIComponent(t)}`;
+}
+
+let infoCache: { token: string | null; p: Promise<Info> } | null = null;
+/** GET /api/v1/info, once per token. */
+export function getInfo(): Promise<Info> {
+  const t = getToken();
+  if (!infoCache || infoCache.token !== t) {
+    const p = ok(api.GET("/api/v1/info"));
+    infoCache = { token: t, p };
+    p.catch(() => (infoCache = null));
+  }
+  return infoCache.p;
 }

@@ -23,9 +23,10 @@ describe("LatestFrameScheduler", () => {
     s.request(P(1), 8, 8, 50);
     expect(s.frame(5)).toBe(true);
     expect(s.frame(3)).toBe(false);
-    expect(s.frame(5)).toBe(false);
+    expect(s.frame(4)).toBe(false);
+    expect(s.frame(5)).toBe(true); // the same view re-rendered by the server (new checkpoint)
     expect(s.dropped).toBe(2);
-    expect(s.drawn).toBe(1);
+    expect(s.drawn).toBe(2);
   });
   it("a late answer to an old request does not release the newer in-flight one", () => {
     const sent: FrameRequest[] = [];

@@ -7,6 +7,7 @@ export interface FrameRequest {
   h: number;
   fov: number;
   seq: number;
+  moving?: boolean;
 }
 
 export type Send = (req: FrameRequest) => void;
@@ -27,8 +28,8 @@ export class LatestFrameScheduler {
   ) {}
 
   /** Asks for a frame; replaces any request that has not been sent yet. */
-  request(pose: number[], w: number, h: number, fov: number): void {
-    this.pending = { pose, w, h, fov };
+  request(pose: number[], w: number, h: number, fov: number, moving = false): void {
+    this.pending = { pose, w, h, fov, moving };
     this.pump();
   }
 
@@ -45,10 +46,13 @@ export class LatestFrameScheduler {
     this.send(this.inflight);
   }
 
-  /** A frame for `seq` arrived. Returns true when it should be drawn (it is not stale). */
-  frame(seq: number | undefined): boolean {
-    const s = seq ?? this.inflight?.seq ?? this.lastDrawnSeq + 1;
-    const fresh = s > this.lastDrawnSeq;
+  /**
+   * A frame for `seq` arrived. Returns true when it should be drawn: it is not older than the newest
+   * frame drawn (the same seq again is a server-side refresh of the view, e.g. a new checkpoint).
+   */
+  frame(seq: number | undefined | null): boolean {
+    const s = seq ?? this.inflight?.seq ?? this.lastDrawnSeq;
+    const fresh = s >= this.lastDrawnSeq;
     if (fresh) {
       this.lastDrawnSeq = s;
       this.drawn += 1;

@@ -25,13 +25,16 @@ export function applyEvent(job: Job, ev: SseEvent): { job: Job; log?: string } {
   const inner = looksLikeJob(o.job) ? o.job : null;
   if (inner) return { job: inner };
   const next: Job = { ...job };
-  for (const k of ["state", "stage", "progress", "eta_seconds", "error", "warnings", "attempts", "cancel_requested", "started_at", "finished_at", "worker_id"] as const) {
+  // `progress` events carry the stage's own fraction; the job's overall progress comes with `job` snapshots.
+  for (const k of ["state", "stage", ...(ev.event === "progress" ? [] : ["progress"]), "eta_seconds", "error", "warnings", "attempts", "cancel_requested", "started_at", "finished_at", "worker_id"]) {
     if (k in o) (next as Record<string, unknown>)[k] = o[k];
   }
   if (o.metrics && typeof o.metrics === "object") next.metrics = { ...(job.metrics ?? {}), ...(o.metrics as object) };
   if (ev.event === "warning" && o.code) next.warnings = [...(job.warnings ?? []), o as unknown as NonNullable<Job["warnings"]>[number]];
   let log: string | undefined;
   if (ev.event === "log") log = String(o.message ?? o.line ?? o.text ?? ev.data);
+  else if (ev.event === "warning" && o.message) log = `warning ${String(o.code ?? "")}: ${String(o.message)}`;
+  else if (ev.event === "stage" && o.stage) log = `stage ${String(o.stage)}`;
   return { job: next, log };
 }
 
@@ -82,7 +85,7 @@ export function watchJob(initial: Job, h: LiveJobHandlers): () => void {
       const stateChanged = next.state !== job.state;
       job = next;
       h.onJob(next);
-      if (stateChanged || TERMINAL.has(next.state)) scheduleRefetch(true);
+      if (stateChanged || TERMINAL.has(next.state) || ev.event === "end") scheduleRefetch(true);
       else if (ev.event !== "log") scheduleRefetch();
     },
     onError: (_err, fatal) => {

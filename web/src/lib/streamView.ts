@@ -179,7 +179,7 @@ export class StreamView {
     const r = this.canvas.getBoundingClientRect();
     const { w, h: hh } = frameSize(r.width || 640, r.height || 480, Math.min(2, window.devicePixelRatio || 1), this.moving);
     this.lastSize = `${w}×${hh}`;
-    this.sched.request(orbitPose(this.orbit), w, hh, this.orbit.fov);
+    this.sched.request(orbitPose(this.orbit), w, hh, this.orbit.fov, this.moving);
   }
 
   /** Applies a camera change: low resolution now, full resolution once still. */

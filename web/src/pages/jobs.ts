@@ -1,4 +1,4 @@
-import { api, ok, type Job, type Scene } from "../api/client";
+import { api, getInfo, ok, type Job, type Scene } from "../api/client";
 import { clear, h } from "../lib/dom";
 import { formatDuration, formatTime } from "../lib/format";
 import { progressCell, psnrOf, stateBadge } from "../lib/jobUi";
@@ -81,11 +81,17 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
   };
 
   const loadOps = async () => {
+    // Only operators may list workers and the queue; others would get 403s.
+    const info = await getInfo().catch(() => null);
+    if (info?.owner?.role !== "operator") {
+      ops.hidden = true;
+      return false;
+    }
     const [w, qd] = await Promise.all([api.GET("/api/v1/workers"), api.GET("/api/v1/queue")]);
     if (!alive) return;
     if (!w.response.ok || !qd.response.ok || !w.data || !qd.data) {
       ops.hidden = true; // 403 for non-operators
-      return;
+      return false;
     }
     clear(ops);
     ops.hidden = false;
@@ -106,13 +112,14 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
             h("thead", {}, h("tr", {}, h("th", {}, `Queue${qd.data.backend ? ` (${qd.data.backend})` : ""}`), h("th", {}, "Queued"), h("th", {}, "Running"))),
             h("tbody", {}, Object.entries(qd.data.pools).map(([pool, v]) => h("tr", {}, h("td", {}, pool), h("td", {}, v.queued ?? 0), h("td", {}, v.running ?? 0))))))),
     );
+    return true;
   };
 
   await load();
-  void loadOps().catch(() => (ops.hidden = true));
+  let isOperator = await loadOps().catch(() => false);
   const timer = setInterval(() => {
     void load().catch(() => {});
-    if (!ops.hidden) void loadOps().catch(() => {});
+    if (isOperator) void loadOps().then((v) => (isOperator = v)).catch(() => {});
   }, 5000);
 
   return () => {
