@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-
 from typing import Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request

@@ -50,7 +50,7 @@ def register_artifacts(db: Database, job_id: str, job_dir: Path) -> None:
         s.query(Artifact).filter(Artifact.job_id == job_id).delete()
         for name, (rel, media, kind) in ARTIFACTS.items():
             p = job_dir / rel
-            if p.is_file():
+            if p.is_file() and p.stat().st_size > 0:
                 s.add(Artifact(job_id=job_id, name=name, relpath=rel, bytes=p.stat().st_size,
                                media_type=media, kind=kind))
 
