@@ -106,12 +106,9 @@ def probe_image(path: Path, config: IngestConfig | None = None) -> ProbeResult:
     try:
         from PIL import Image
 
-        old = Image.MAX_IMAGE_PIXELS
-        Image.MAX_IMAGE_PIXELS = max(cfg.max_pixels, 1)
-        try:
-            dec = imageio.decode(path, fmt)
-        finally:
-            Image.MAX_IMAGE_PIXELS = old
+        # the header passed the pixel limit: Pillow's own bomb guard would only repeat it
+        del Image
+        dec = imageio.decode(path, fmt)
     except Exception as e:  # noqa: BLE001
         return ProbeResult(False, f"cannot decode {fmt}: {_short(e)}", "UPLOAD_INVALID", w, h, fmt)
     info = {k: v for k, v in dec.exif.items() if k != "raw_size"}
@@ -178,13 +175,14 @@ def _looks_like_video(head: bytes) -> bool:
 
 
 def list_files(root: Path, limit: int) -> list[Path]:
-    """Regular files under root (nested), sorted, skipping hidden/system files and symlinks."""
+    """Files under root (nested), sorted, skipping hidden/system files. (Zip members are never links:
+    archive extraction refuses them; a local folder may link to its images.)"""
     out: list[Path] = []
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root)
         if any(part.startswith(".") or part in ("__MACOSX", "Thumbs.db") for part in rel.parts):
             continue
-        if p.is_symlink() or not p.is_file():
+        if not p.is_file():
             continue
         out.append(p)
         if len(out) > limit:
@@ -297,7 +295,10 @@ def run_preflight(images: list[IngestedImage], config: IngestConfig, n_rejected:
                             details={"images": len(images), "minimum": config.min_images, "rejected": n_rejected})
     warnings = pf.check_count(len(images), n_rejected)
     if config.preflight:
-        stats = [pf.ImageStats(**im.stats) for im in images]
+        import dataclasses
+
+        keys = {f.name for f in dataclasses.fields(pf.ImageStats)}
+        stats = [pf.ImageStats(**{k: v for k, v in im.stats.items() if k in keys}) for im in images]
         warnings += pf.check_set([im.name for im in images], stats, [im.camera_key for im in images],
                                  [(im.width, im.height) for im in images], sequential=sequential)
     return warnings

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,7 @@ def sniff_file(path: Path) -> str | None:
 
 
 _heif_registered = False
+_LOCK = threading.Lock()
 
 
 def _register_heif() -> None:
@@ -81,7 +83,14 @@ def header_size(path: Path, fmt: str) -> tuple[int, int]:
 
     if fmt == "heif":
         _register_heif()
-    with Image.open(path) as im:
+    with _LOCK:
+        old = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None  # opening reads the header only; the caller applies its own limit
+        try:
+            im = Image.open(path)
+        finally:
+            Image.MAX_IMAGE_PIXELS = old
+    with im:
         w, h = im.size
         try:
             orient = im.getexif().get(0x0112, 1)

@@ -24,6 +24,7 @@ from worker.scene import Scene
 class SfmConfig:
     feature_max_size: int = 1600  # long side (px) features are extracted at (0: the working copy's size)
     max_features: int = 8192
+    peak_threshold: float = 0.0066667  # SIFT contrast threshold (COLMAP's default 0.02/3)
     camera_model: str = "SIMPLE_RADIAL"  # one camera per camera_key (device + resolution + focal)
     refine_principal_point: str = "auto"  # "auto": when >= 10 images share a camera | "yes" | "no"
     matcher: str = "auto"  # auto | exhaustive | sequential | retrieval
@@ -146,6 +147,7 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
     long_side = max(max(im.width, im.height) for im in ingested.images)
     opts.max_image_size = config.feature_max_size if config.feature_max_size > 0 else long_side
     opts.sift.max_num_features = config.max_features
+    opts.sift.peak_threshold = config.peak_threshold
     info = {"cameras": []}
     done = 0
     for key, ims in groups.items():
