@@ -1,0 +1,144 @@
+"""Exports: field.onnx (input frame, parity-checked with onnxruntime), mesh.glb/.ply, cameras.json."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from worker.nerf.field import OnnxField
+from worker.scene import Scene
+
+
+def write_cameras(scene: Scene, path: Path) -> None:
+    """Cameras in the INPUT frame (OpenCV axes), with the normalisation used internally."""
+    T = np.asarray(scene.to_input, np.float64)
+    s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
+    cams = []
+    for c in scene.cameras:
+        m = T @ c.c2w_np
+        m[:3, :3] /= s
+        cams.append({"name": c.name, "width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
+                     "cy": c.cy, "c2w": m.tolist(), "split": c.split})
+    path.write_text(json.dumps({"axes": "opencv", "frame": "input", "to_input": T.tolist(), "cameras": cams},
+                               indent=1))
+
+
+def _onnx_module(model, scene: Scene) -> OnnxField:
+    import copy
+
+    f = copy.deepcopy(model.field).cpu().eval()
+    f.use_native = False
+    return OnnxField(f, scene.to_input, model.bound).eval()
+
+
+def export_onnx(model, scene: Scene, path: Path, n_check: int = 100_000, render_check: bool = True,
+                seed: int = 0) -> dict[str, Any]:
+    import onnxruntime as ort
+
+    t0 = time.perf_counter()
+    mod = _onnx_module(model, scene)
+    ex_p = torch.zeros(16, 3)
+    ex_d = torch.nn.functional.normalize(torch.ones(16, 3), dim=1)
+    torch.onnx.export(mod, (ex_p, ex_d), str(path), input_names=["positions", "directions"],
+                      output_names=["density", "rgb"], opset_version=17, dynamo=False,
+                      dynamic_axes={"positions": {0: "N"}, "directions": {0: "N"}, "density": {0: "N"},
+                                    "rgb": {0: "N"}})
+    export_s = time.perf_counter() - t0
+    # parity on random points of the scene cube, mapped to the input frame
+    g = torch.Generator().manual_seed(seed)
+    xn = (torch.rand(n_check, 3, generator=g) * 2 - 1) * model.bound
+    T = torch.tensor(np.asarray(scene.to_input), dtype=torch.float32)
+    pos = xn @ T[:3, :3].T + T[:3, 3]
+    dirs = torch.nn.functional.normalize(torch.randn(n_check, 3, generator=g), dim=1)
+    with torch.no_grad():
+        d_t, c_t = mod(pos, dirs)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = max(1, torch.get_num_threads())
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    t1 = time.perf_counter()
+    d_o, c_o = sess.run(["density", "rgb"], {"positions": pos.numpy(), "directions": dirs.numpy()})
+    ort_s = time.perf_counter() - t1
+    # density is unbounded above: compare it relative to its scale, colour absolutely
+    dd = np.abs(d_o - d_t.numpy())
+    rel = dd / np.maximum(1.0, np.abs(d_t.numpy()))
+    out: dict[str, Any] = {
+        "opset": 17, "n_points": n_check, "inputs": ["positions", "directions"], "outputs": ["density", "rgb"],
+        "max_abs_diff_density": float(dd.max()), "max_rel_diff_density": float(rel.max()),
+        "max_abs_diff_rgb": float(np.abs(c_o - c_t.numpy()).max()),
+        "export_seconds": export_s, "ort_seconds": ort_s, "bytes": path.stat().st_size,
+        "min_density": float(d_o.min()), "rgb_range": [float(c_o.min()), float(c_o.max())],
+    }
+    out["max_abs_diff"] = max(out["max_rel_diff_density"], out["max_abs_diff_rgb"])
+    out["ok"] = bool(out["max_abs_diff"] <= 1e-4 and out["min_density"] >= 0)
+    if render_check and scene.test:
+        out.update(_render_check(model, scene, sess))
+    return out
+
+
+def _render_check(model, scene: Scene, sess) -> dict[str, Any]:
+    """One held-out view rendered with the field evaluated by onnxruntime vs torch (same sampler)."""
+    from worker.evaluate import psnr
+    from worker.nerf.render import render_image
+    from worker.scene import load_image
+
+    cam = scene.test[0].scaled(0.5)
+    T = np.asarray(scene.to_input, np.float64)
+    s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
+    A = torch.tensor(T[:3, :3], dtype=torch.float32)
+    t = torch.tensor(T[:3, 3], dtype=torch.float32)
+    bound = model.bound
+
+    def ort_field(x01, dirs):
+        xn = x01 * (2 * bound) - bound
+        pos = (xn @ A.T + t).numpy()
+        dd = (dirs @ (A / s).T).numpy()
+        dens, rgb = sess.run(["density", "rgb"], {"positions": pos, "directions": dd})
+        return torch.from_numpy(dens) * s, torch.from_numpy(rgb)  # input units -> normalised
+
+    t0 = time.perf_counter()
+    a = render_image(ort_field, cam, model.grid, model.dt, model.bg)
+    t_ort = time.perf_counter() - t0
+    b = model.render(cam)
+    gt = torch.from_numpy(load_image(cam, scene.background, (cam.width, cam.height)))
+    pa, pb = psnr(torch.from_numpy(a), gt), psnr(torch.from_numpy(b), gt)
+    return {"render_view": cam.name, "render_psnr_ort": pa, "render_psnr_torch": pb,
+            "render_psnr_diff_db": abs(pa - pb), "render_ort_seconds": t_ort}
+
+
+def export_mesh(model, scene: Scene, exports: Path, cfg) -> dict[str, Any]:
+    from worker.mesh import extract_mesh, save_mesh
+
+    bound = model.bound
+    field = model.field
+
+    def dens(p: np.ndarray) -> np.ndarray:
+        x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)
+        with torch.no_grad():
+            return field.density(x01)[0].cpu().numpy()
+
+    def col(p: np.ndarray, d: np.ndarray) -> np.ndarray:
+        x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)
+        dt = torch.nn.functional.normalize(torch.from_numpy(d.astype(np.float32)), dim=1).to(model.device)
+        with torch.no_grad():
+            return field(x01, dt)[1].cpu().numpy()
+
+    # the occupied part of the cube bounds the mesh grid
+    occ = model.grid.occ
+    G = occ.shape[0]
+    nz = torch.nonzero(occ)
+    if len(nz):
+        lo = (nz.min(0).values.float() / G * 2 - 1) * bound
+        hi = ((nz.max(0).values.float() + 1) / G * 2 - 1) * bound
+    else:
+        lo, hi = torch.full((3,), -bound), torch.full((3,), bound)
+    mesh, stats = extract_mesh(dens, lo.tolist(), hi.tolist(), cfg.mesh_resolution, cfg.mesh_threshold, col,
+                               to_output=np.asarray(scene.to_input), max_faces=cfg.mesh_faces)
+    formats = ["glb", "ply"] + (["obj"] if cfg.mesh_obj else [])
+    if len(mesh.faces):
+        stats["files"] = save_mesh(mesh, exports, formats)
+    return stats
