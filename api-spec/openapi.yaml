@@ -143,6 +143,21 @@ paths:
         "413": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "507": {$ref: "#/components/responses/Problem"}
+  /api/v1/scenes/{scene_id}/poses:
+    parameters: [{$ref: "#/components/parameters/SceneId"}]
+    post:
+      tags: [uploads]
+      summary: Known cameras (NeRF / Instant-NGP transforms document); jobs on the scene then skip SfM
+      description: Frames are matched to the scene's images by file name stem. Matrices must be finite 4x4 camera-to-world (OpenGL axes).
+      operationId: uploadPoses
+      requestBody:
+        required: true
+        content: {application/json: {schema: {type: object, required: [frames], additionalProperties: true, properties: {frames: {type: array, items: {type: object}}}}}}
+      responses:
+        "200": {description: Matching result, content: {application/json: {schema: {$ref: "#/components/schemas/PosesResult"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/scenes/{scene_id}/uploads:
     parameters: [{$ref: "#/components/parameters/SceneId"}]
     post:
@@ -471,6 +486,14 @@ components:
         accepted: {type: integer}
         rejected: {type: integer}
         warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
+    PosesResult:
+      type: object
+      required: [frames, matched, unmatched, images_without_pose]
+      properties:
+        frames: {type: integer}
+        matched: {type: integer}
+        unmatched: {type: array, items: {type: string}}
+        images_without_pose: {type: array, items: {type: string}}
     UploadCreate:
       type: object
       required: [name, size]

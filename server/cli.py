@@ -41,7 +41,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
     n = settings.embedded_workers if workers is None else workers
     env = {**os.environ, "PHOTOFIELD_DATA_DIR": str(settings.data_dir.resolve()),
            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
-    procs = [subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=env) for _ in range(n)]
+    from worker.runtime.procs import die_with_parent
+
+    procs = [subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=env, preexec_fn=die_with_parent)
+             for _ in range(n)]
 
     def stop(*_):
         for p in procs:

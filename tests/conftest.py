@@ -145,3 +145,61 @@ def wait_job(client_get, job_id: str, timeout: float = 600, states=("succeeded",
             return job
         time.sleep(0.5)
     raise AssertionError(f"job {job_id} still {job.get('state')} after {timeout}s: {job}")
+
+
+# ------------------------------------------------------------------ scale-out shape: PostgreSQL + Redis
+PG_ADMIN_URL = os.environ.get("PHOTOFIELD_TEST_PG", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+REDIS_URL = os.environ.get("PHOTOFIELD_TEST_REDIS", "redis://127.0.0.1:6379")
+
+
+@pytest.fixture
+def pg_url():
+    """A fresh PostgreSQL database for one test, dropped afterwards."""
+    import uuid
+
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    name = f"pf_test_{uuid.uuid4().hex[:10]}"
+    try:
+        with admin.connect() as c:
+            c.execute(text(f'CREATE DATABASE "{name}"'))
+    except Exception as e:  # the suite must run against real PostgreSQL: make test starts it
+        pytest.fail(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {e}")
+    url = PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
+    yield url
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+@pytest.fixture
+def redis_url():
+    """A Redis database number of its own, flushed before and after."""
+    import random
+
+    import redis
+
+    n = random.randint(1, 15)
+    url = f"{REDIS_URL}/{n}"
+    try:
+        r = redis.Redis.from_url(url)
+        r.flushdb()
+    except Exception as e:
+        pytest.fail(f"Redis not reachable at {url}: {e}")
+    yield url
+    r.flushdb()
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def any_settings(request, tmp_path):
+    """Settings for the embedded shape and for the scale-out shape (PostgreSQL + Redis)."""
+    from worker.settings import Settings
+
+    kw = {}
+    if request.param == "postgres":
+        kw = {"database_url": request.getfixturevalue("pg_url"), "queue_url": request.getfixturevalue("redis_url")}
+    s = Settings(data_dir=tmp_path / "data", lease_seconds=4.0, heartbeat_seconds=0.5, reaper_seconds=0.5,
+                 cancel_grace_seconds=2.0, **kw)
+    s.ensure_dirs()
+    return s

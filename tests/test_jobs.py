@@ -14,10 +14,12 @@ from worker.store import Database, Job, Owner, Scene, utcnow
 
 
 @pytest.fixture
-def db(settings):
-    d = Database(settings.db_url)
+def db(any_settings):
+    """The state machine runs on SQLite (embedded) and PostgreSQL (scale-out) alike."""
+    d = Database(any_settings.db_url)
     d.migrate()
-    return d
+    yield d
+    d.dispose()
 
 
 def new_job(db, method="sfm") -> str:
@@ -106,12 +108,27 @@ def test_a_lost_workers_heartbeat_no_longer_counts(db):
     assert not jobs.finish(db, jid, "w1", "succeeded")
 
 
-def test_queue_round_trip_sqlite(settings):
-    queue.enqueue(settings.queue, "cpu", "job-a")
-    queue.enqueue(settings.queue, "cpu", "job-b")
-    assert queue.depth(settings.queue, "cpu") == 2
-    assert {queue.dequeue(settings.queue, "cpu"), queue.dequeue(settings.queue, "cpu")} == {"job-a", "job-b"}
-    assert queue.dequeue(settings.queue, "cpu") is None
+def test_queue_round_trip(any_settings):
+    q = any_settings.queue
+    queue.enqueue(q, "cpu", "job-a")
+    queue.enqueue(q, "cpu", "job-b")
+    queue.enqueue(q, "gpu", "job-c")
+    assert queue.depth(q, "cpu") == 2 and queue.depth(q, "gpu") == 1
+    assert {queue.dequeue(q, "cpu"), queue.dequeue(q, "cpu")} == {"job-a", "job-b"}
+    assert queue.dequeue(q, "cpu") is None and queue.dequeue(q, "gpu") == "job-c"
+
+
+def test_concurrent_claims_have_one_winner(any_settings):
+    """Eight threads race for one job on a real database; exactly one wins."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    db = Database(any_settings.db_url)
+    db.migrate()
+    jid = new_job(db)
+    with ThreadPoolExecutor(8) as ex:
+        wins = list(ex.map(lambda i: jobs.claim(db, jid, f"w{i}", 30) is not None, range(8)))
+    assert sum(wins) == 1
+    db.dispose()
 
 
 def start_worker(settings) -> subprocess.Popen:

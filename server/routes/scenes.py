@@ -360,3 +360,61 @@ def commit_upload(upload_id: str, request: Request, p: Principal = Depends(authe
         u.state = "committed"
         st.storage.remove_tree(folder)
         return ing.summary()
+
+
+# ------------------------------------------------------------------------------------------ known poses
+
+@router.post("/scenes/{scene_id}/poses", tags=["uploads"], responses={401: {}, 404: {}, 422: {}})
+async def upload_poses(scene_id: str, request: Request, p: Principal = Depends(authenticate)):
+    """Known cameras as a NeRF/Instant-NGP transforms document: SfM is then skipped for this scene."""
+    import json
+    import math
+
+    st = state(request)
+    raw = await request.body()
+    if len(raw) > 64 * 1024**2:
+        raise Problem(422, "The pose document is larger than 64 MiB.", "POSES_INVALID")
+    try:
+        doc = json.loads(raw)
+    except ValueError as e:
+        raise Problem(422, f"The pose document is not JSON: {e}", "POSES_INVALID") from e
+    frames = doc.get("frames") if isinstance(doc, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise Problem(422, "The pose document has no 'frames' list.", "POSES_INVALID")
+    if not any(k in doc for k in ("camera_angle_x", "fl_x")) and not all("fl_x" in f for f in frames):
+        raise Problem(422, "Intrinsics missing: give camera_angle_x or fl_x.", "POSES_INVALID")
+    with st.db.session() as s:
+        owned_scene(s, p, scene_id)
+        images = s.scalars(select(Image).where(Image.scene_id == scene_id)).all()
+    by_stem = {Path(i.name).stem: i.name for i in images}
+    matched, unmatched, bad = [], [], []
+    for i, f in enumerate(frames):
+        m = f.get("transform_matrix") if isinstance(f, dict) else None
+        ok = isinstance(m, list) and len(m) in (3, 4) and all(
+            isinstance(r, list) and len(r) == 4 and all(isinstance(x, int | float) and math.isfinite(x) for x in r)
+            for r in m)
+        if not ok:
+            bad.append(i)
+            continue
+        stem = Path(str(f.get("file_path", ""))).name
+        stem = Path(stem).stem if Path(stem).suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff",
+                                                                 ".exr", ".heic", ".webp") else stem
+        name = by_stem.get(stem) or by_stem.get(safe_name(stem))
+        if name is None:
+            unmatched.append(str(f.get("file_path")))
+            continue
+        matched.append({**f, "file_path": f"./{name}",
+                        "transform_matrix": m if len(m) == 4 else [*m, [0, 0, 0, 1]]})
+    if bad:
+        raise Problem(422, f"{len(bad)} frame(s) have no finite 4x4 transform_matrix (first: {bad[0]}).",
+                      "POSES_INVALID")
+    if not matched:
+        raise Problem(422, "No frame names an uploaded image; upload the images first.", "POSES_INVALID",
+                      errors=[{"unmatched": unmatched[:50]}])
+    out = {k: v for k, v in doc.items() if k != "frames"}
+    out["frames"] = matched
+    folder = st.storage.scene_dir(scene_id) / "poses"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "transforms.json").write_text(json.dumps(out))
+    return {"frames": len(frames), "matched": len(matched), "unmatched": unmatched[:200],
+            "images_without_pose": sorted(set(by_stem.values()) - {m["file_path"][2:] for m in matched})[:200]}

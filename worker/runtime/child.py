@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import resource
+import shutil
 import signal
 import sys
 import time
@@ -80,6 +81,10 @@ def materialise_inputs(db: Database, storage: Storage, job: Job) -> Path:
                 os.link(storage.blob_path(im.sha256), dst)
             except OSError:
                 os.symlink(storage.blob_path(im.sha256), dst)
+    poses = storage.scene_dir(job.scene_id) / "poses" / "transforms.json"
+    if poses.exists():  # known cameras uploaded for this scene: ingest reads them and skips SfM
+        shutil.copyfile(poses, folder / "transforms.json")
+        wanted.add("transforms.json")
     for f in folder.iterdir():  # images deleted from the scene since
         if f.name not in wanted:
             f.unlink()

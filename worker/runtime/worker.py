@@ -20,6 +20,7 @@ from sqlalchemy import select
 
 from worker.context import pick_device
 from worker.runtime import jobs, queue
+from worker.runtime.procs import die_with_parent
 from worker.settings import Settings
 from worker.storage import Storage
 from worker.store import Artifact, Database, Job, WorkerRow, utcnow
@@ -159,7 +160,8 @@ class Worker:
         })
         logf = open(job_dir / "log.txt", "ab")
         proc = subprocess.Popen([sys.executable, "-m", "worker.runtime.child", job_id], stdout=logf,
-                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                                stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                preexec_fn=die_with_parent)
         cancel_at: float | None = None
         term_at: float | None = None
         grace = self.settings.cancel_grace_seconds
