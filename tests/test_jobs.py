@@ -14,6 +14,11 @@ from worker.store import Database, Job, Owner, Scene, utcnow
 
 
 @pytest.fixture
+def db_for_client(app):
+    return app.state.pf.db
+
+
+@pytest.fixture
 def db(any_settings):
     """The state machine runs on SQLite (embedded) and PostgreSQL (scale-out) alike."""
     d = Database(any_settings.db_url)
@@ -131,10 +136,10 @@ def test_concurrent_claims_have_one_winner(any_settings):
     db.dispose()
 
 
-def start_worker(settings) -> subprocess.Popen:
+def start_worker(settings, **extra_env: str) -> subprocess.Popen:
     env = {**os.environ, "PHOTOFIELD_DATA_DIR": str(settings.data_dir), "PHOTOFIELD_LEASE_SECONDS": "4",
            "PHOTOFIELD_HEARTBEAT_SECONDS": "0.5", "PHOTOFIELD_REAPER_SECONDS": "0.5",
-           "PHOTOFIELD_CANCEL_GRACE_SECONDS": "2"}
+           "PHOTOFIELD_CANCEL_GRACE_SECONDS": "2", **extra_env}
     return subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=env, cwd=REPO,
                             start_new_session=True)
 
@@ -179,3 +184,59 @@ def test_cancel_during_sfm_stops_the_child_within_10s(client, auth, settings, da
     finally:
         os.killpg(w.pid, signal.SIGTERM)
         w.wait(timeout=30)
+
+
+def test_over_budget_job_fails_out_of_memory_and_is_not_retried(client, auth, settings, datasets):
+    scene_id = upload_temple(client, auth, datasets)
+    job = client.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": "sfm"}, headers=auth).json()
+    budget = 120 * 2**20  # less than the job's Python process needs
+    w = start_worker(settings, PHOTOFIELD_JOB_MEMORY_BYTES=str(budget))
+    try:
+        j = wait_job(lambda p: client.get(p, headers=auth), job["id"], timeout=120)
+        assert j["state"] == "failed" and j["error"]["code"] == "OUT_OF_MEMORY", j
+        assert j["error"]["details"]["budget_bytes"] == budget
+        assert j["error"]["details"]["rss_bytes"] > budget
+        time.sleep(2)  # several reaper rounds: the job stays failed, one attempt
+        j = client.get(f"/api/v1/jobs/{job['id']}", headers=auth).json()
+        assert j["state"] == "failed" and j["attempts"] == 1
+        assert child_pids(job["id"]) == []
+    finally:
+        os.killpg(w.pid, signal.SIGTERM)
+        w.wait(timeout=30)
+
+
+def test_events_resume_after_last_event_id(client, auth, db_for_client):
+    """SSE: a client that reconnects with Last-Event-ID gets exactly the events it missed."""
+    scene = client.post("/api/v1/scenes", json={}, headers=auth).json()
+    db = db_for_client
+    with db.session() as s:
+        from sqlalchemy import select
+
+        from worker.store import Owner
+
+        owner = s.scalars(select(Owner).where(Owner.name == "alice")).one()
+        j = Job(scene_id=scene["id"], owner_id=owner.id, method="sfm", preset="balanced", options={}, pool="cpu",
+                state="queued", created_at=utcnow(), metrics={}, warnings=[])
+        s.add(j)
+        s.flush()
+        jid = j.id
+        jobs.add_event(s, jid, "state", {"state": "queued"})
+    jobs.claim(db, jid, "w1", 30)
+    jobs.finish(db, jid, "w1", "failed", error={"code": "SFM_NO_RECONSTRUCTION", "message": "m", "hint": "h"})
+
+    def read(headers):
+        ids, kinds = [], []
+        with client.stream("GET", f"/api/v1/jobs/{jid}/events", headers={**auth, **headers}) as r:
+            for line in r.iter_lines():
+                if line.startswith("id: "):
+                    ids.append(int(line[4:]))
+                elif line.startswith("event: "):
+                    kinds.append(line[7:])
+                    if line == "event: end":
+                        break
+        return ids, kinds
+
+    ids, kinds = read({})
+    assert len(ids) == 3 and kinds[-1] == "end"
+    again, _ = read({"Last-Event-ID": str(ids[0])})
+    assert again == ids[1:]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import signal
 import sys
@@ -91,15 +90,11 @@ def materialise_inputs(db: Database, storage: Storage, job: Job) -> Path:
     return folder
 
 
-def _limit_memory(budget: int | None) -> int:
+def _memory_budget(budget: int | None) -> int:
+    """The budget the supervising worker enforces on this process tree (it kills the tree above it)."""
     import psutil
 
-    budget = budget or int(psutil.virtual_memory().total * 0.8)
-    try:
-        resource.setrlimit(resource.RLIMIT_AS, (budget * 4, budget * 4))  # torch reserves address space
-    except (ValueError, OSError):
-        pass
-    return budget
+    return budget or int(psutil.virtual_memory().total * 0.8)
 
 
 def main(job_id: str) -> int:
@@ -111,7 +106,7 @@ def main(job_id: str) -> int:
         scene_row = s.get(Scene, job.scene_id)
     out = storage.job_dir(job_id)
     out.mkdir(parents=True, exist_ok=True)
-    budget = _limit_memory(settings.job_memory_bytes)
+    budget = _memory_budget(settings.job_memory_bytes)
     device = pick_device(job.options.get("device", settings.device))
     threads = free_cores()
     try:
@@ -142,6 +137,18 @@ def main(job_id: str) -> int:
         if e.code == "OUT_OF_MEMORY":
             err["details"] = {**err.get("details", {}), "budget_bytes": budget}
         result = {"state": "failed", "error": err}
+    except OSError as e:
+        import errno
+
+        if e.errno == errno.ENOSPC:
+            result = {"state": "failed", "error": {"code": "DISK_FULL", "message": f"The disk filled up: {e}",
+                                                   "hint": "Free space on the data volume, then retry the job."}}
+        else:
+            import traceback
+
+            traceback.print_exc()
+            result = {"state": "failed", "error": {"code": "INTERNAL", "message": f"{type(e).__name__}: {e}",
+                                                   "hint": "An unexpected error: report the job id."}}
     except MemoryError:
         result = {"state": "failed", "error": {"code": "OUT_OF_MEMORY", "message": "Ran out of memory.",
                                                "hint": "Use a smaller preset or a lower resolution.",

@@ -16,6 +16,7 @@ import time
 import uuid
 from pathlib import Path
 
+import psutil
 from sqlalchemy import select
 
 from worker.context import pick_device
@@ -164,10 +165,17 @@ class Worker:
                                 preexec_fn=die_with_parent)
         cancel_at: float | None = None
         term_at: float | None = None
+        oom: int | None = None
         grace = self.settings.cancel_grace_seconds
+        budget = self.settings.job_memory_bytes or int(psutil.virtual_memory().total * 0.8)
         last_beat = 0.0
         while proc.poll() is None:
             now = time.monotonic()
+            if oom is None and (rss := _tree_rss(proc.pid)) > budget:
+                # Over its memory budget: kill now (before the kernel's OOM killer picks a victim) and do
+                # not retry, since the same job would only die the same way.
+                oom = rss
+                _signal_group(proc.pid, signal.SIGKILL)
             if now - last_beat >= self.settings.heartbeat_seconds:
                 last_beat = now
                 try:
@@ -195,6 +203,13 @@ class Worker:
         if self.stop.is_set() and cancel_at is not None and not self._cancel_requested(job_id):
             return  # leave the job to the reaper (resumable)
         result = _read_result(job_dir)
+        if oom is not None:
+            result = {"state": "failed", "error": {
+                "code": "OUT_OF_MEMORY",
+                "message": f"The job used {oom / 2**20:.0f} MiB, over its budget of {budget / 2**20:.0f} MiB.",
+                "hint": "Use a smaller preset or a lower resolution, or give workers more memory "
+                        "(PHOTOFIELD_JOB_MEMORY_BYTES).",
+                "details": {"budget_bytes": budget, "rss_bytes": oom}}}
         if result is None:
             if cancel_at is not None:
                 result = {"state": "canceled", "error": {"code": "CANCELED", "message": "Canceled on request.",
@@ -217,6 +232,22 @@ class Worker:
     def _cancel_requested(self, job_id: str) -> bool:
         with self.db.session() as s:
             return bool(s.execute(select(Job.cancel_requested).where(Job.id == job_id)).scalar_one_or_none())
+
+
+def _tree_rss(pid: int) -> int:
+    """Resident memory of a process and all its descendants."""
+    try:
+        p = psutil.Process(pid)
+        procs = [p, *p.children(recursive=True)]
+    except psutil.Error:
+        return 0
+    total = 0
+    for q in procs:
+        try:
+            total += q.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
 
 
 def _signal_group(pid: int, sig: int) -> None:
