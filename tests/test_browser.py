@@ -84,6 +84,7 @@ def test_browser_flow(live_server, datasets, tmp_path):
             page.fill("#token", live_server.token)
             shot(page, "signin")
             page.click("button[type=submit]")
+            page.locator("#nav").get_by_role("link", name="Upload").click()
             page.wait_for_url("**/#/upload**")
             page.evaluate("window.__noReload = 'marker'")
 

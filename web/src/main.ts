@@ -51,11 +51,11 @@ async function route(): Promise<void> {
   const path = location.hash.replace(/^#/, "") || "/jobs";
   if (typeof cleanup === "function") cleanup();
   cleanup = undefined;
-  if (!getToken() && path !== "/signin") {
+  const [bare] = path.split("?");
+  if (!getToken() && bare !== "/signin") {
     location.replace(`#/signin?next=${encodeURIComponent(path)}`);
     return;
   }
-  const [bare] = path.split("?");
   renderNav(bare);
   clear(main);
   for (const [re, page, title] of routes) {

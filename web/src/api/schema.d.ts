@@ -183,6 +183,28 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/scenes/{scene_id}/poses": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                scene_id: components["parameters"]["SceneId"];
+            };
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Known cameras (NeRF / Instant-NGP transforms document); jobs on the scene then skip SfM
+         * @description Frames are matched to the scene's images by file name stem. Matrices must be finite 4x4 camera-to-world (OpenGL axes).
+         */
+        post: operations["uploadPoses"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/scenes/{scene_id}/uploads": {
         parameters: {
             query?: never;
@@ -566,6 +588,12 @@ export interface components {
             accepted: number;
             rejected: number;
             warnings: components["schemas"]["Warning"][];
+        };
+        PosesResult: {
+            frames: number;
+            matched: number;
+            unmatched: string[];
+            images_without_pose: string[];
         };
         UploadCreate: {
             name: string;
@@ -965,6 +993,39 @@ export interface operations {
             413: components["responses"]["Problem"];
             422: components["responses"]["Problem"];
             507: components["responses"]["Problem"];
+        };
+    };
+    uploadPoses: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                scene_id: components["parameters"]["SceneId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": {
+                    frames: Record<string, never>[];
+                } & {
+                    [key: string]: unknown;
+                };
+            };
+        };
+        responses: {
+            /** @description Matching result */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["PosesResult"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
         };
     };
     createUpload: {

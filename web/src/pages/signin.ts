@@ -13,6 +13,7 @@ export function signinPage(root: HTMLElement): void {
     { class: "card signin", "aria-labelledby": "signin-title" },
     h("h1", { id: "signin-title" }, "Sign in"),
     h("p", { class: "help" }, "Paste an API token (", h("code", {}, "photofield token create NAME"), "). It is kept in this browser only."),
+    h("input", { type: "text", name: "username", autocomplete: "username", value: "photofield", hidden: true, "aria-hidden": "true" }),
     h("label", { for: "token" }, "Token", input),
     h("p", {}, button),
     msg,
