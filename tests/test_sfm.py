@@ -1,0 +1,205 @@
+"""SfM with real pycolmap on real images: temple against its ground truth, failure codes on real cases,
+video (sequential matching), cancellation inside pycolmap calls, and the output contract."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from worker.bench.sfm import compare_to_gt, load_middlebury_par, scene_poses
+from worker.context import StageContext
+from worker.datasets import datasets_dir
+from worker.errors import Canceled, PipelineError
+from worker.ingest import IngestConfig, ingest
+from worker.sfm import PRESETS, SfmConfig, assign_split, config_from, run_sfm
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+D = datasets_dir()
+TEMPLE = D / "middlebury_templeSparseRing"
+THREADS = 2
+
+
+def ctx_for(tmp: Path, **kw) -> StageContext:
+    return StageContext(out_dir=tmp, threads=THREADS, **kw)
+
+
+@pytest.fixture(scope="module")
+def temple_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("temple")
+    events: list = []
+    ctx = ctx_for(tmp, on_event=lambda k, d: events.append((k, d)))
+    ing = ingest(TEMPLE, tmp / "ingest", IngestConfig(), ctx)
+    scene = run_sfm(ing, tmp / "sfm", PRESETS["balanced"], ctx)
+    return tmp, ing, scene, events
+
+
+def test_temple_16_of_16_accurate(temple_run):
+    tmp, ing, scene, _ = temple_run
+    assert len(scene.cameras) == 16
+    gt = load_middlebury_par(TEMPLE / "templeSR_par.txt")
+    poses, focals = scene_poses(scene)
+    res = compare_to_gt(poses, gt, focals)
+    assert res["registered"] == 16 and not res["missing"]
+    assert res["rot_err_median_deg"] < 0.5 and res["rot_err_max_deg"] < 1.5
+    assert res["centre_err_median_rel"] < 0.01
+    assert res["focal_err_median_rel"] < 0.01  # focal recovered to 1% (GT 1520.4 px)
+
+
+def test_temple_output_contract(temple_run):
+    tmp, ing, scene, events = temple_run
+    sfm = tmp / "sfm"
+    for f in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (sfm / "sparse" / "0" / f).is_file()
+    rep = json.loads((sfm / "report.json").read_text())
+    assert rep["registered"] == 16 and rep["total"] == 16 and rep["unregistered"] == []
+    assert rep["matcher"] == "exhaustive" and rep["mapper"] == "global"
+    assert 0 < rep["mean_reproj_error"] < 1.0 and rep["components"] == [16]
+    assert rep["seed"] == 0 and rep["options"]["max_features"] == PRESETS["balanced"].max_features
+    assert {"features", "matching", "mapping_global", "undistort"} <= set(rep["timings"])
+    # PINHOLE cameras over undistorted images written under sfm/images, all train
+    import cv2
+
+    for c in scene.cameras:
+        p = Path(c.image_path)
+        assert p.parent == sfm / "images" and p.is_file()
+        im = cv2.imread(str(p))
+        assert im.shape[:2] == (c.height, c.width)
+        assert c.split == "train" and c.fx > 0 and 0 < c.cx < c.width
+    assert len(scene.points) > 300 and scene.colors.shape == scene.points.shape
+    assert scene.source == "sfm" and scene.bounded
+    # normalised frame: cameras at ~3 from the focus, +z is the cameras' up
+    centres = np.stack([c.c2w_np[:3, 3] for c in scene.cameras])
+    assert abs(np.linalg.norm(centres, axis=1).mean() - 3.0) < 0.3
+    up = np.mean([-c.c2w_np[:3, 1] for c in scene.cameras], axis=0)
+    assert up[2] / np.linalg.norm(up) > 0.99
+    # to_input maps back to the sparse model's frame
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sfm / "sparse" / "0"))
+    for c in scene.cameras[:4]:
+        C = rec.find_image_with_name(c.name).projection_center()
+        back = (scene.to_input @ np.append(c.c2w_np[:3, 3], 1))[:3]
+        assert np.allclose(back, C, atol=1e-6 * max(1.0, float(np.abs(C).max())))
+    # progress per stage
+    msgs = [d["message"] for k, d in events if k == "progress"]
+    assert any(m.startswith("extracting features") for m in msgs)
+    assert any(m.startswith("matching") for m in msgs) and any(m.startswith("mapping") for m in msgs)
+    assert msgs[-1] == "registered 16/16"
+
+
+def test_assign_split(temple_run):
+    _, _, scene, _ = temple_run
+    assign_split(scene, "every-8th")
+    test = [c.name for c in scene.test]
+    assert test == ["templeSR0001.png", "templeSR0009.png"]
+    assign_split(scene, "test")  # known split kept
+    assert [c.name for c in scene.test] == test
+    assign_split(scene, "none")
+    assert not scene.test
+    assign_split(scene, "test")  # no known split: every 8th
+    assert len(scene.test) == 2
+    with pytest.raises(ValueError):
+        assign_split(scene, "bogus")
+    for c in scene.cameras:
+        c.split = "train"
+
+
+def _stage_images(dst: Path, files: list[Path], prefix: str = "") -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    for k, p in enumerate(files):
+        (dst / f"{prefix or k}_{p.name}").write_bytes(p.read_bytes())
+    return dst
+
+
+def test_unrelated_images_no_reconstruction(tmp_path):
+    # one photo from each of nine unrelated captures
+    files = [sorted(TEMPLE.glob("*.png"))[0], sorted((D / "middlebury_dinoSparseRing").glob("*.png"))[0],
+             sorted((D / "opensfm_lund" / "images").iterdir())[0], sorted((D / "ngp_fox" / "images").iterdir())[0],
+             sorted((D / "beer_can_colmap" / "images").iterdir())[0],
+             sorted((D / "hard_cake_8views" / "images").iterdir())[0],
+             sorted((D / "hard_british_museum_internet" / "images").iterdir())[0],
+             sorted((D / "dtu_scan65" / "image").iterdir())[0],
+             sorted((D / "sceaux_castle" / "images").iterdir())[0]]
+    up = _stage_images(tmp_path / "up", files)
+    ctx = ctx_for(tmp_path)
+    ing = ingest(up, tmp_path / "ingest", IngestConfig(max_size=800), ctx)
+    assert len(ing.images) == 9
+    with pytest.raises(PipelineError) as e:
+        run_sfm(ing, tmp_path / "sfm", PRESETS["preview"], ctx)
+    assert e.value.code in ("SFM_NO_RECONSTRUCTION", "SFM_LOW_REGISTRATION")
+    assert e.value.hint
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["error"]["code"] == e.value.code and rep["total"] == 9
+
+
+@pytest.mark.slow
+def test_unrelated_set_mixed_in_low_registration(tmp_path):
+    """The temple plus six photos of a cathedral: the temple is placed, the others are named."""
+    lund = sorted((D / "opensfm_lund" / "images").iterdir())[::5][:6]
+    up = _stage_images(tmp_path / "up", sorted(TEMPLE.glob("*.png")), "temple")
+    _stage_images(up, lund, "lund")
+    ctx = ctx_for(tmp_path)
+    ing = ingest(up, tmp_path / "ingest", IngestConfig(max_size=640), ctx)
+    scene = run_sfm(ing, tmp_path / "sfm", config_from("balanced", max_features=2048), ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["registered"] >= 16 and rep["total"] == 22
+    assert {c.name for c in scene.cameras} >= {f"temple_{p.name}" for p in TEMPLE.glob("*.png")}
+    w = {x.code: x for x in ctx.warnings}
+    assert "SFM_LOW_REGISTRATION" in w  # 16/22 < 80%
+    assert set(w["SFM_LOW_REGISTRATION"].details["unregistered"]) <= {f"lund_{p.name}" for p in lund}
+    assert len(w["SFM_LOW_REGISTRATION"].details["unregistered"]) == 22 - rep["registered"]
+    # below the fallback ratio the other mapper was tried too, and both results are reported
+    assert [a["mapper"] for a in rep["mapping"]] == ["global", "incremental"]
+
+
+@pytest.mark.slow
+def test_video_uses_sequential_matching(tmp_path):
+    from tests.test_ingest import write_fox_video
+
+    v = tmp_path / "fox.mp4"
+    write_fox_video(v, n=30)
+    ctx = ctx_for(tmp_path)
+    ing = ingest(v, tmp_path / "ingest", IngestConfig(video_frames=20), ctx)
+    assert ing.kind == "video" and len(ing.images) == 20
+    scene = run_sfm(ing, tmp_path / "sfm", config_from("preview", max_features=2048), ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["matcher"] == "sequential"
+    assert rep["registered"] >= 16 and len(scene.cameras) == rep["registered"]
+
+
+def test_cancel_during_features(tmp_path):
+    ing = ingest(TEMPLE, tmp_path / "ingest", IngestConfig(), ctx_for(tmp_path))
+    ctx = ctx_for(tmp_path, cancel_check=lambda: True)
+    with pytest.raises(Canceled):
+        run_sfm(ing, tmp_path / "sfm", PRESETS["balanced"], ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["error"]["code"] == "CANCELED" and "mapping" not in rep
+
+
+def test_cancel_during_global_mapping_stops_the_child(tmp_path):
+    up = _stage_images(tmp_path / "up", sorted(TEMPLE.glob("*.png"))[:8], "t")
+    ing = ingest(up, tmp_path / "ingest", IngestConfig(max_size=400), ctx_for(tmp_path))
+    state = {"cancel": False}
+
+    def on_event(kind, data):
+        if kind == "progress" and data["message"].startswith("mapping"):
+            state["cancel"] = True
+
+    ctx = ctx_for(tmp_path, cancel_check=lambda: state["cancel"], on_event=on_event)
+    with pytest.raises(Canceled):
+        run_sfm(ing, tmp_path / "sfm", config_from("preview", max_features=512), ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["error"]["code"] == "CANCELED" and "features" in rep["timings"]
+    assert not (tmp_path / "sfm" / "sparse" / "0" / "images.bin").exists()
+
+
+def test_presets_and_config():
+    assert {"preview", "balanced", "quality", "auto"} <= set(PRESETS)
+    assert isinstance(PRESETS["balanced"], SfmConfig)
+    c = config_from("quality", seed=7)
+    assert c.seed == 7 and c.max_features == PRESETS["quality"].max_features
+    json.dumps(c.to_dict())
