@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -144,7 +145,7 @@ class _NativeRaster(torch.autograd.Function):
         from worker.gaussians import _ext
 
         ext = _ext.load()
-        image, final_t, last, offsets, ids = ext.rasterize_forward(
+        image, final_t, last, offsets, ids, times = ext.rasterize_forward(
             means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), depths.detach(), extents,
             background.detach(), width, height)
         ctx.save_for_backward(means2d, conics, colors, opacities, extents, background, offsets, ids, final_t,
@@ -153,6 +154,7 @@ class _NativeRaster(torch.autograd.Function):
         ctx.stats = stats
         if stats is not None:
             stats["pairs"] = int(ids.numel())
+            stats["bin_s"], stats["raster_s"] = (float(x) for x in times)
         return image
 
     @staticmethod
@@ -161,11 +163,13 @@ class _NativeRaster(torch.autograd.Function):
 
         means2d, conics, colors, opacities, extents, background, offsets, ids, final_t, last = ctx.saved_tensors
         w, h = ctx.size
+        t0 = time.perf_counter()
         g_m, g_c, g_col, g_o, g_bg, g_abs = _ext.load().rasterize_backward(
             means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), extents, background.detach(),
             offsets, ids, final_t, last, grad_image, w, h)
         if ctx.stats is not None:
             ctx.stats["absgrad"] = g_abs
+            ctx.stats["raster_bwd_s"] = time.perf_counter() - t0
         return g_m, g_c, g_col, g_o, g_bg, None, None, None, None, None
 
 

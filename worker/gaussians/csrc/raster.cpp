@@ -169,7 +169,7 @@ static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int
 }
 
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
-// tile offsets [T+1], ids [M].
+// tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]).
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                              torch::Tensor opacities, torch::Tensor depths, torch::Tensor extents,
                                              torch::Tensor background, int64_t width, int64_t height) {
@@ -178,7 +178,9 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   opacities = opacities.contiguous(); depths = depths.contiguous(); extents = extents.contiguous();
   background = background.contiguous();
   const int W = static_cast<int>(width), H = static_cast<int>(height);
+  const double t0 = omp_get_wtime();
   Bins bins = bin_gaussians(means2d, depths, extents, W, H);
+  const double t1 = omp_get_wtime();
   auto image = torch::empty({H, W, 3}, torch::kFloat32);
   auto final_t = torch::empty({H, W}, torch::kFloat32);
   auto last = torch::empty({H, W}, torch::kInt32);
@@ -259,7 +261,10 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       }
     }
   }
-  return {image, final_t, last, bins.offsets, bins.ids};
+  auto times = torch::empty({2}, torch::kFloat64);
+  times.data_ptr<double>()[0] = t1 - t0;
+  times.data_ptr<double>()[1] = omp_get_wtime() - t1;
+  return {image, final_t, last, bins.offsets, bins.ids, times};
 }
 
 // Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3],

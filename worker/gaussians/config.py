@@ -1,0 +1,131 @@
+"""Typed configuration, presets (budgets, not iteration counts) and the job options they expose."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass
+class GaussiansConfig:
+    preset: str = "balanced"
+    # budget
+    max_seconds: float = 600.0  # wall seconds of training (held-out evaluation and checkpoints not counted)
+    max_steps: int = 0  # 0 = no step limit (tests use a small one for determinism)
+    max_gaussians: int = 0  # 0 = from the scene: budget_factor × SfM points, clamped to [min, max]_budget
+    budget_factor: float = 10.0
+    min_budget: int = 20_000
+    max_budget: int = 150_000
+    init_random: int = 30_000  # random points inside the cameras' frustums when the scene has none
+    # model
+    sh_degree: int = 3
+    sh_up_fracs: tuple[float, ...] = (0.15, 0.3, 0.45)  # budget fraction at which each SH band is switched on
+    background: str = "auto"  # auto (the scene's) | white | black
+    # resolution: downscale divides the input resolution (2 = half); resolution (>0) caps the longest side
+    downscale: float = 1.0
+    resolution: int = 0
+    res_schedule: tuple[tuple[float, float], ...] = ((0.0, 0.25), (0.08, 0.5), (0.25, 1.0))
+    # optimisation
+    ssim_weight: float = 0.2
+    ssim_from_frac: float = 0.0
+    lr_means: float = 1.6e-4  # × scene extent, decays ×0.01 over the budget
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacities: float = 5e-2
+    lr_sh0: float = 2.5e-3
+    lr_shN: float = 2.5e-3 / 20
+    # densification (budgeted growth)
+    densify_every: int = 100
+    densify_from_step: int = 100
+    densify_until_frac: float = 0.6
+    grad_threshold: float = 2e-4
+    prune_opacity: float = 0.005
+    percent_dense: float = 0.01
+    opacity_reset_fracs: tuple[float, ...] = ()
+    opacity_reg: float = 0.0
+    scale_reg: float = 0.0
+    # evaluation, early stop, checkpoints
+    eval_points: int = 12  # held-out PSNR samples over the budget (the PSNR-vs-time curve)
+    eval_views: int = 8  # size of the held-out subset used during training
+    early_stop: bool = False
+    plateau_db: float = 0.05
+    plateau_patience: int = 3
+    checkpoint_seconds: float = 60.0
+    min_psnr: float = 20.0  # LOW_QUALITY warning below this held-out PSNR
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | torch (reference; slow)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+PRESETS: dict[str, GaussiansConfig] = {
+    "preview": GaussiansConfig(
+        preset="preview", max_seconds=80.0, budget_factor=3.0, min_budget=15_000, max_budget=40_000,
+        init_random=15_000, sh_degree=1, sh_up_fracs=(0.4,), res_schedule=((0.0, 0.25), (0.15, 0.5), (0.45, 1.0)),
+        densify_every=100, densify_until_frac=0.6, eval_points=6, checkpoint_seconds=30.0, ssim_weight=0.2,
+        min_psnr=18.0),
+    "balanced": GaussiansConfig(preset="balanced", max_seconds=540.0),
+    "quality": GaussiansConfig(
+        preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
+        init_random=50_000, res_schedule=((0.0, 0.25), (0.05, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
+        eval_points=20, checkpoint_seconds=120.0),
+    "auto": GaussiansConfig(
+        preset="auto", max_seconds=1800.0, budget_factor=10.0, min_budget=20_000, max_budget=200_000,
+        early_stop=True, eval_points=30, densify_until_frac=0.35, checkpoint_seconds=120.0),
+}
+
+OPTIONS: list[dict[str, Any]] = [
+    {"name": "preset", "type": "string", "default": "balanced", "choices": list(PRESETS), "min": None,
+     "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (stops "
+                          "when held-out quality stops improving)."},
+    {"name": "max_seconds", "type": "number", "default": None, "min": 5, "max": 86_400, "choices": None,
+     "help": "Training wall-time budget in seconds (overrides the preset's)."},
+    {"name": "max_gaussians", "type": "integer", "default": None, "min": 1_000, "max": 10_000_000,
+     "choices": None, "help": "Cap on the number of gaussians (default: a multiple of the SfM point count)."},
+    {"name": "sh_degree", "type": "integer", "default": None, "min": 0, "max": 3, "choices": None,
+     "help": "Spherical-harmonics degree of the view-dependent colour (0 = flat colour)."},
+    {"name": "background", "type": "string", "default": "auto", "choices": ["auto", "white", "black"],
+     "min": None, "max": None, "help": "Background behind the gaussians (auto: the dataset's, e.g. white for "
+                                       "NeRF-synthetic)."},
+    {"name": "downscale", "type": "number", "default": 1.0, "min": 1.0, "max": 16.0, "choices": None,
+     "help": "Train and evaluate at the input resolution divided by this."},
+    {"name": "resolution", "type": "integer", "default": 0, "min": 0, "max": 8192, "choices": None,
+     "help": "Longest image side in pixels for training and evaluation (0 = input resolution)."},
+    {"name": "seed", "type": "integer", "default": 0, "min": 0, "max": 2**31 - 1, "choices": None,
+     "help": "Random seed."},
+    {"name": "device", "type": "string", "default": "auto", "choices": ["auto", "cpu", "cuda"], "min": None,
+     "max": None, "help": "auto: CUDA (gsplat) when a GPU is visible, else the native CPU rasterizer."},
+]
+
+
+def make_config(preset: str | None = None, options: dict[str, Any] | None = None) -> GaussiansConfig:
+    """The preset's config with job options applied (unknown options are ignored; None means default)."""
+    opts = dict(options or {})
+    name = preset or opts.pop("preset", None) or "balanced"
+    opts.pop("preset", None)
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]
+    names = {f.name: f for f in fields(GaussiansConfig)}
+    updates: dict[str, Any] = {}
+    for k, v in opts.items():
+        if v is None or k not in names:
+            continue
+        cur = getattr(cfg, k)
+        if isinstance(cur, bool):
+            v = bool(v)
+        elif isinstance(cur, int):
+            v = int(v)
+        elif isinstance(cur, float):
+            v = float(v)
+        elif isinstance(cur, tuple):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        updates[k] = v
+    cfg = replace(cfg, **updates)
+    if cfg.sh_degree < 0 or cfg.sh_degree > 3:
+        raise ValueError("sh_degree must be 0..3")
+    return cfg
+
+
+__all__ = ["GaussiansConfig", "PRESETS", "OPTIONS", "make_config", "field"]

@@ -1,0 +1,161 @@
+"""Exports: INRIA-layout binary splat.ply, antimatter15 scene.splat (32-byte rows), cameras.json.
+
+Everything is written in the input frame: `to_input` is a similarity (s·R, t) applied to positions, scales
+(log + log s), rotations (R·q) and camera poses. Degree-1 SH is rotated with R; higher bands are kept as is
+when R is the identity (the case for our normalisation, which only scales and shifts), else dropped.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SH_C0 = 0.28209479177387814
+
+
+def _similarity(to_input: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    M = np.asarray(to_input, dtype=np.float64)
+    A = M[:3, :3]
+    s = float(np.cbrt(np.linalg.det(A))) if np.linalg.det(A) > 0 else float(np.linalg.norm(A[:, 0]))
+    R = A / s
+    return s, R, M[:3, 3]
+
+
+def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(x, R[2, 1] - R[1, 2])
+    y = np.copysign(y, R[0, 2] - R[2, 0])
+    z = np.copysign(z, R[1, 0] - R[0, 1])
+    return np.array([w, x, y, z])
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def to_input_frame(g: dict[str, np.ndarray], to_input: np.ndarray) -> dict[str, np.ndarray]:
+    """g: means [N,3], scales (log) [N,3], quats (wxyz) [N,4], opacities (logit) [N], sh0 [N,1,3], shN [N,K,3]."""
+    s, R, t = _similarity(to_input)
+    out = dict(g)
+    out["means"] = (g["means"].astype(np.float64) @ (s * R).T + t).astype(np.float32)
+    out["scales"] = (g["scales"] + np.log(s)).astype(np.float32)
+    q = g["quats"] / np.maximum(np.linalg.norm(g["quats"], axis=1, keepdims=True), 1e-12)
+    out["quats"] = _quat_mul(_rotmat_to_quat(R)[None], q).astype(np.float32)
+    if not np.allclose(R, np.eye(3), atol=1e-6) and g["shN"].shape[1]:
+        shN = np.zeros_like(g["shN"])
+        # band 1 basis is (-y, z, -x) · c: rotate the (x, y, z) coefficient vector with R
+        P = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], dtype=np.float64)  # (x,y,z) from (c1,c2,c3)
+        band = g["shN"][:, :3, :].astype(np.float64)  # [N,3 coeffs,3 rgb]
+        xyz = np.einsum("ij,njc->nic", P, band)
+        rot = np.einsum("ij,njc->nic", R, xyz)
+        shN[:, :3] = np.einsum("ji,njc->nic", P, rot)  # P is orthogonal
+        out["shN"] = shN.astype(np.float32)
+    return out
+
+
+def ply_properties(n_rest: int) -> list[str]:
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(3 * n_rest)]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    return names
+
+
+def write_ply(path: Path, g: dict[str, np.ndarray]) -> int:
+    n = g["means"].shape[0]
+    shN = g["shN"]
+    k = shN.shape[1]
+    cols = [g["means"], np.zeros((n, 3), np.float32), g["sh0"].reshape(n, 3),
+            # INRIA layout: f_rest is channel-major (all R coefficients, then G, then B)
+            shN.transpose(0, 2, 1).reshape(n, 3 * k), g["opacities"].reshape(n, 1), g["scales"], g["quats"]]
+    data = np.ascontiguousarray(np.concatenate(cols, axis=1).astype("<f4"))
+    names = ply_properties(k)
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(data.tobytes())
+    tmp.replace(path)
+    return path.stat().st_size
+
+
+def read_ply(path: Path) -> dict[str, np.ndarray]:
+    """Reads a binary little-endian float-only vertex PLY (our export) into {property: array}."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode("ascii").splitlines()
+    if header[0] != "ply" or "binary_little_endian" not in header[1]:
+        raise ValueError("not a binary little-endian PLY")
+    n = 0
+    names: list[str] = []
+    for line in header:
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"]:
+            n = int(parts[2])
+        elif parts and parts[0] == "property":
+            if parts[1] != "float":
+                raise ValueError(f"unsupported property type {parts[1]}")
+            names.append(parts[2])
+    data = np.frombuffer(raw, dtype="<f4", count=n * len(names), offset=end).reshape(n, len(names))
+    return {nm: data[:, i] for i, nm in enumerate(names)}
+
+
+def write_splat(path: Path, g: dict[str, np.ndarray]) -> int:
+    """antimatter15 .splat: per gaussian position f32×3, scale f32×3 (linear), RGBA u8×4, rotation u8×4
+    (w, x, y, z mapped from [-1, 1] to [0, 255]); rows sorted by importance (size × opacity, descending)."""
+    n = g["means"].shape[0]
+    scales = np.exp(g["scales"]).astype(np.float32)
+    opac = 1 / (1 + np.exp(-g["opacities"].reshape(n)))
+    rgb = np.clip(0.5 + SH_C0 * g["sh0"].reshape(n, 3), 0, 1)
+    order = np.argsort(-(np.prod(scales, axis=1) * opac), kind="stable")
+    q = g["quats"] / np.maximum(np.linalg.norm(g["quats"], axis=1, keepdims=True), 1e-12)
+    rows = np.zeros(n, dtype=[("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rot", "u1", 4)])
+    rows["pos"] = g["means"][order]
+    rows["scale"] = scales[order]
+    rgba = np.concatenate([rgb, opac[:, None]], axis=1)[order]
+    rows["rgba"] = np.clip(rgba * 255 + 0.5, 0, 255).astype(np.uint8)
+    rows["rot"] = np.clip(q[order] * 128 + 128, 0, 255).astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(rows.tobytes())
+    tmp.replace(path)
+    return path.stat().st_size
+
+
+def read_splat(path: Path) -> dict[str, np.ndarray]:
+    raw = np.frombuffer(Path(path).read_bytes(), dtype=[("pos", "<f4", 3), ("scale", "<f4", 3),
+                                                       ("rgba", "u1", 4), ("rot", "u1", 4)])
+    return {"means": raw["pos"], "scales": raw["scale"], "rgba": raw["rgba"],
+            "quats": (raw["rot"].astype(np.float32) - 128) / 128}
+
+
+def write_cameras(path: Path, cameras: list[Any], to_input: np.ndarray) -> None:
+    s, R, t = _similarity(to_input)
+    out = []
+    for c in cameras:
+        m = np.asarray(c.c2w, dtype=np.float64)
+        c2w = np.eye(4)
+        c2w[:3, :3] = R @ m[:3, :3]
+        c2w[:3, 3] = s * (R @ m[:3, 3]) + t
+        out.append({"name": c.name, "split": c.split, "width": c.width, "height": c.height, "fx": c.fx,
+                    "fy": c.fy, "cx": c.cx, "cy": c.cy, "c2w": c2w.tolist(), "axes": "opencv"})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"frame": "input", "cameras": out}, indent=1))
+
+
+def export_all(out_dir: Path, g: dict[str, np.ndarray], scene: Any) -> dict[str, int]:
+    ex = out_dir / "exports"
+    gi = to_input_frame(g, scene.to_input)
+    sizes = {"splat.ply": write_ply(ex / "splat.ply", gi), "scene.splat": write_splat(ex / "scene.splat", gi)}
+    write_cameras(ex / "cameras.json", scene.cameras, scene.to_input)
+    return sizes

@@ -1,0 +1,578 @@
+"""3DGS trainer under a wall-time budget: init, progressive resolution, SH schedule, budgeted densification,
+held-out PSNR curve, early stop, checkpoints with exact resume, final evaluation and exports."""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import resource
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from worker.context import StageContext, free_cores, write_json
+from worker.errors import PipelineError, Warning_
+from worker.evaluate import evaluate_views, psnr, ssim_map
+from worker.gaussians import export as gexport
+from worker.gaussians.backends import CamT, pick_backend, render
+from worker.gaussians.config import GaussiansConfig, make_config
+from worker.scene import Camera, Scene, load_image
+
+PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
+CKPT = "ckpt.pt"
+
+
+class Timer:
+    """Accumulates wall seconds per phase (the per-step profile)."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.total[name] += time.perf_counter() - t0
+
+    def add(self, name: str, seconds: float) -> None:
+        self.total[name] += seconds
+
+
+# ----------------------------------------------------------------------------------------------- model
+
+def _knn_scale(points: np.ndarray) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    if len(points) < 4:
+        return np.full(len(points), 0.01, np.float32)
+    d, _ = cKDTree(points).query(points, k=4)
+    return np.sqrt(np.mean(d[:, 1:] ** 2, axis=1)).clip(1e-4, None).astype(np.float32)
+
+
+def random_points_in_frustums(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniform points in the scene's bounds, kept when at least two training cameras see them."""
+    cams = scene.train or scene.cameras
+    r = float(scene.radius)
+    out: list[np.ndarray] = []
+    have = 0
+    for _ in range(50):
+        p = rng.uniform(-r, r, size=(max(n, 1000) * 2, 3))
+        seen = np.zeros(len(p), np.int32)
+        for c in cams[:: max(1, len(cams) // 32)]:
+            w2c = np.linalg.inv(c.c2w_np)
+            pc = p @ w2c[:3, :3].T + w2c[:3, 3]
+            z = pc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = c.fx * pc[:, 0] / z + c.cx
+                v = c.fy * pc[:, 1] / z + c.cy
+            seen += (z > 0.05) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        keep = p[seen >= min(2, len(cams))]
+        out.append(keep)
+        have += len(keep)
+        if have >= n:
+            break
+    pts = np.concatenate(out)[:n] if out else np.zeros((0, 3))
+    if len(pts) == 0:
+        pts = rng.uniform(-r, r, size=(n, 3))
+    return pts.astype(np.float32)
+
+
+def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    if len(scene.points) >= 100:
+        pts = np.asarray(scene.points, np.float32)
+        cols = np.asarray(scene.colors, np.float32) / 255.0 if len(scene.colors) == len(pts) else \
+            np.full((len(pts), 3), 0.5, np.float32)
+    else:
+        pts = random_points_in_frustums(scene, cfg.init_random, rng)
+        cols = rng.uniform(0, 1, size=(len(pts), 3)).astype(np.float32)
+    n = len(pts)
+    scale = _knn_scale(pts)
+    k = (cfg.sh_degree + 1) ** 2 - 1
+    quats = np.zeros((n, 4), np.float32)
+    quats[:, 0] = 1
+    params = {
+        "means": torch.from_numpy(pts.copy()),
+        "scales": torch.from_numpy(np.log(np.repeat(scale[:, None], 3, axis=1))),
+        "quats": torch.from_numpy(quats),
+        "opacities": torch.full((n,), math.log(0.1 / 0.9)),
+        "sh0": torch.from_numpy(((cols - 0.5) / 0.28209479177387814)[:, None, :].astype(np.float32)),
+        "shN": torch.zeros((n, k, 3)),
+    }
+    return {k_: v.contiguous().requires_grad_(True) for k_, v in params.items()}
+
+
+class Adam:
+    """Adam over the parameter dict whose state follows densification (index / append rows)."""
+
+    def __init__(self, params: dict[str, torch.Tensor], lrs: dict[str, float], eps: float = 1e-15):
+        self.params = params
+        self.lrs = dict(lrs)
+        self.eps = eps
+        self.b1, self.b2 = 0.9, 0.999
+        self.t = 0
+        self.m = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in params.items()}
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        bc1 = 1 - self.b1 ** self.t
+        bc2 = 1 - self.b2 ** self.t
+        for k, p in self.params.items():
+            g = p.grad
+            if g is None:
+                continue
+            m, v = self.m[k], self.v[k]
+            m.mul_(self.b1).add_(g, alpha=1 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
+            denom = (v / bc2).sqrt_().add_(self.eps)
+            p.addcdiv_(m, denom, value=-self.lrs[k] / bc1)
+            p.grad = None
+
+    def replace(self, params: dict[str, torch.Tensor], keep: torch.Tensor | None, n_new_from: torch.Tensor | None):
+        """New param dict: rows `keep` of the old ones (None = all), then fresh rows (zero moments)."""
+        for k in params:
+            m, v = self.m[k], self.v[k]
+            if keep is not None:
+                m, v = m[keep], v[keep]
+            if n_new_from is not None and len(n_new_from):
+                z = torch.zeros((len(n_new_from),) + m.shape[1:], dtype=m.dtype)
+                m, v = torch.cat([m, z]), torch.cat([v, z])
+            self.m[k], self.v[k] = m.contiguous(), v.contiguous()
+        self.params = params
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "m": self.m, "v": self.v, "lrs": self.lrs}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        self.t, self.m, self.v, self.lrs = sd["t"], sd["m"], sd["v"], dict(sd["lrs"])
+
+
+def _quat_rotmat(q: torch.Tensor) -> torch.Tensor:
+    from worker.gaussians.backends import quat_to_rotmat
+
+    return quat_to_rotmat(q)
+
+
+# ----------------------------------------------------------------------------------------------- data
+
+class Views:
+    """Training images, cached per resolution level (float32 H×W×3 tensors)."""
+
+    def __init__(self, cams: list[Camera], background: str | None, base_factor: float):
+        self.cams = cams
+        self.background = background
+        self.base = base_factor
+        self.cache: dict[float, tuple[list[Camera], list[torch.Tensor]]] = {}
+
+    def level(self, scale: float) -> tuple[list[Camera], list[torch.Tensor]]:
+        f = self.base * scale
+        if f not in self.cache:
+            cams = [c.scaled(f) if f != 1.0 else c for c in self.cams]
+            imgs = [torch.from_numpy(load_image(c0, self.background, (c.width, c.height)))
+                    for c0, c in zip(self.cams, cams, strict=True)]
+            # keep at most two levels in memory
+            if len(self.cache) >= 2:
+                self.cache.pop(min(self.cache))
+            self.cache[f] = (cams, imgs)
+        return self.cache[f]
+
+
+def base_factor(cam: Camera, cfg: GaussiansConfig) -> float:
+    f = 1.0 / max(1.0, cfg.downscale)
+    if cfg.resolution and max(cam.width, cam.height) * f > cfg.resolution:
+        f = cfg.resolution / max(cam.width, cam.height)
+    return f
+
+
+# ----------------------------------------------------------------------------------------------- training
+
+def _background(cfg: GaussiansConfig, scene: Scene) -> str:
+    if cfg.background != "auto":
+        return cfg.background
+    return scene.background or "black"
+
+
+def _bg_tensor(name: str, gen: torch.Generator) -> torch.Tensor:
+    if name == "white":
+        return torch.ones(3)
+    if name == "random":
+        return torch.rand(3, generator=gen)
+    return torch.zeros(3)
+
+
+def _budget(scene: Scene, cfg: GaussiansConfig) -> int:
+    if cfg.max_gaussians:
+        return int(cfg.max_gaussians)
+    n = len(scene.points)
+    return int(min(cfg.max_budget, max(cfg.min_budget, cfg.budget_factor * n)))
+
+
+def _extent(scene: Scene) -> float:
+    cs = np.stack([c.c2w_np[:3, 3] for c in scene.train or scene.cameras])
+    return float(1.1 * np.linalg.norm(cs - cs.mean(0), axis=1).max()) or 1.0
+
+
+def _peak_rss() -> int:
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def _ckpt_save(path: Path, state: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def model_arrays(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: params[k].detach().cpu().numpy().astype(np.float32) for k in PARAM_NAMES}
+
+
+class Trainer:
+    def __init__(self, scene: Scene, out_dir: Path, cfg: GaussiansConfig, ctx: StageContext):
+        self.scene, self.out_dir, self.cfg, self.ctx = scene, Path(out_dir), cfg, ctx
+        requested = cfg.device if cfg.device != "auto" else (ctx.device or "auto")
+        self.backend = pick_backend(requested)
+        if self.backend == "cuda" and not torch.cuda.is_available():
+            raise PipelineError("INTERNAL", "device cuda requested but no GPU is visible")
+        self.dev = "cuda" if self.backend == "cuda" else "cpu"
+        self.timer = Timer()
+        self.bg_name = _background(cfg, scene)
+        self.budget = _budget(scene, cfg)
+        self.extent = _extent(scene)
+        if not scene.train:
+            raise PipelineError("TOO_FEW_IMAGES", "the scene has no training views")
+        self.base = base_factor(scene.train[0], cfg)
+        self.views = Views(scene.train, scene.background, self.base)
+        test = scene.test
+        k = min(cfg.eval_views, len(test))
+        self.eval_cams = [test[i * len(test) // k].scaled(self.base) if self.base != 1 else test[i * len(test) // k]
+                          for i in range(k)] if k else []
+        self.eval_gt: list[torch.Tensor] | None = None
+
+    # -- schedules
+    def frac(self) -> float:
+        f = self.elapsed / max(self.cfg.max_seconds, 1e-9)
+        if self.cfg.max_steps:
+            f = max(f, self.step / self.cfg.max_steps)
+        return min(1.0, f)
+
+    def res_scale(self, f: float) -> float:
+        s = 1.0
+        for start, scale in self.cfg.res_schedule:
+            if f >= start:
+                s = scale
+        # never render below ~64 px on the long side
+        long_side = max(self.scene.train[0].width, self.scene.train[0].height) * self.base
+        return max(s, min(1.0, 64.0 / long_side))
+
+    def sh_degree(self, f: float) -> int:
+        d = 0
+        for i, start in enumerate(self.cfg.sh_up_fracs[: self.cfg.sh_degree]):
+            if f >= start:
+                d = i + 1
+        return d
+
+    def lr_means(self, f: float) -> float:
+        return self.cfg.lr_means * self.extent * (0.01 ** f)
+
+    # -- state
+    def fresh(self) -> None:
+        cfg = self.cfg
+        rng = np.random.default_rng(cfg.seed)
+        self.params = init_params(self.scene, cfg, rng)
+        self.params = {k: v.detach().to(self.dev).requires_grad_(True) for k, v in self.params.items()}
+        self.opt = Adam(self.params, self._lrs(0.0))
+        self.step = 0
+        self.elapsed = 0.0
+        self.curve: list[dict[str, Any]] = []
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.pyrng = random.Random(cfg.seed)
+        self.perm: list[int] = []
+        self.grad_acc = torch.zeros(self.n)
+        self.grad_cnt = torch.zeros(self.n)
+        self.resets_done = 0
+        self.resumed_from: int | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.params["means"].shape[0])
+
+    def _lrs(self, f: float) -> dict[str, float]:
+        c = self.cfg
+        return {"means": self.lr_means(f), "scales": c.lr_scales, "quats": c.lr_quats,
+                "opacities": c.lr_opacities, "sh0": c.lr_sh0, "shN": c.lr_shN}
+
+    def state(self) -> dict[str, Any]:
+        return {"params": {k: v.detach().cpu() for k, v in self.params.items()}, "opt": self.opt.state_dict(),
+                "step": self.step, "elapsed": self.elapsed, "curve": self.curve, "gen": self.gen.get_state(),
+                "pyrng": self.pyrng.getstate(), "perm": self.perm, "grad_acc": self.grad_acc,
+                "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "config": self.cfg.to_dict(),
+                "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
+                "version": 1}
+
+    def load(self, st: dict[str, Any]) -> None:
+        self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
+        self.opt = Adam(self.params, self._lrs(0.0))
+        self.opt.load_state_dict(st["opt"])
+        self.step, self.elapsed, self.curve = st["step"], st["elapsed"], list(st["curve"])
+        self.gen = torch.Generator()
+        self.gen.set_state(st["gen"])
+        self.pyrng = random.Random()
+        self.pyrng.setstate(st["pyrng"])
+        self.perm = list(st["perm"])
+        self.grad_acc, self.grad_cnt = st["grad_acc"], st["grad_cnt"]
+        self.resets_done = st["resets_done"]
+        self.resumed_from = self.step
+
+    def checkpoint(self) -> None:
+        with self.timer("checkpoint"):
+            _ckpt_save(self.out_dir / "model" / CKPT, self.state())
+
+    # -- densification
+    @torch.no_grad()
+    def densify(self, f: float) -> None:
+        cfg = self.cfg
+        p = self.params
+        n = self.n
+        avg = self.grad_acc / self.grad_cnt.clamp_min(1)
+        opac = torch.sigmoid(p["opacities"])
+        scales = torch.exp(p["scales"]).max(dim=1).values
+        prune = opac < cfg.prune_opacity
+        if self.step > 2 * cfg.densify_every * 5:
+            prune |= scales > 0.1 * self.extent
+        # budgeted growth: the allowed count rises linearly to the budget at densify_until_frac
+        target = int(self.budget * min(1.0, 0.25 + 0.75 * f / max(cfg.densify_until_frac, 1e-6)))
+        room = max(0, target - (n - int(prune.sum())))
+        cand = (avg >= cfg.grad_threshold) & ~prune
+        idx = torch.nonzero(cand).squeeze(1)
+        if len(idx) > room:
+            top = torch.topk(avg[idx], room).indices if room > 0 else idx[:0]
+            idx = idx[top]
+        small = scales[idx] <= cfg.percent_dense * self.extent
+        clone_idx = idx[small]
+        split_idx = idx[~small]
+        new: dict[str, list[torch.Tensor]] = {k: [] for k in PARAM_NAMES}
+        # clone: same gaussian again
+        for k in PARAM_NAMES:
+            new[k].append(p[k][clone_idx])
+        # split: two samples from the gaussian, scaled down by 1.6; the original is removed
+        if len(split_idx):
+            s = torch.exp(p["scales"][split_idx])
+            R = _quat_rotmat(p["quats"][split_idx])
+            for _ in range(2):
+                local = torch.randn(len(split_idx), 3, generator=self.gen) * s
+                new["means"].append(p["means"][split_idx] + (R @ local[..., None])[..., 0])
+                new["scales"].append(p["scales"][split_idx] - math.log(1.6))
+                for k in ("quats", "opacities", "sh0", "shN"):
+                    new[k].append(p[k][split_idx])
+            prune[split_idx] = True
+        keep = ~prune
+        if int(keep.sum()) + len(clone_idx) + 2 * len(split_idx) == 0:
+            raise PipelineError("MODEL_COLLAPSED", "every gaussian was pruned",
+                                details={"step": self.step, "n_before": n})
+        params = {}
+        for k in PARAM_NAMES:
+            params[k] = torch.cat([p[k][keep]] + new[k]).contiguous().requires_grad_(True)
+        n_new = len(clone_idx) + 2 * len(split_idx)
+        self.opt.replace(params, keep, torch.zeros(n_new))
+        self.params = params
+        self.grad_acc = torch.zeros(self.n)
+        self.grad_cnt = torch.zeros(self.n)
+
+    @torch.no_grad()
+    def reset_opacity(self) -> None:
+        p = self.params["opacities"]
+        p.copy_(torch.minimum(p, torch.full_like(p, math.log(0.01 / 0.99))))
+        self.opt.m["opacities"].zero_()
+        self.opt.v["opacities"].zero_()
+
+    # -- evaluation
+    @torch.no_grad()
+    def render_np(self, cam: Camera, sh_degree: int | None = None) -> np.ndarray:
+        bg = _bg_tensor("white" if self.bg_name == "white" else "black", self.gen) if self.bg_name != "random" \
+            else torch.zeros(3)
+        img, _ = render(self.params, CamT.from_camera(cam, self.dev), self.backend, bg.to(self.dev),
+                        self.sh_degree(self.frac()) if sh_degree is None else sh_degree)
+        return img.clamp(0, 1).cpu().numpy()
+
+    def eval_subset(self) -> float | None:
+        if not self.eval_cams:
+            return None
+        t0 = time.perf_counter()
+        if self.eval_gt is None:
+            self.eval_gt = [torch.from_numpy(load_image(c, self.scene.background, (c.width, c.height)))
+                            for c in self.eval_cams]
+        vals = [psnr(torch.from_numpy(self.render_np(c)), gt) for c, gt in zip(self.eval_cams, self.eval_gt,
+                                                                                strict=True)]
+        val = float(np.mean(vals))
+        self.curve.append({"t": round(self.elapsed, 3), "step": self.step, "psnr": val, "n_gaussians": self.n})
+        self.timer.add("eval", time.perf_counter() - t0)
+        return val
+
+    # -- the loop
+    def run(self) -> dict[str, Any]:
+        cfg, ctx = self.cfg, self.ctx
+        threads = ctx.threads if ctx.threads and ctx.threads > 1 else free_cores()
+        torch.set_num_threads(max(1, threads))
+        ckpt = self.out_dir / "model" / CKPT
+        if ctx.resume and ckpt.exists():
+            self.load(torch.load(ckpt, weights_only=False))
+        else:
+            self.fresh()
+        if self.backend == "cpu":
+            from worker.gaussians import _ext
+
+            with self.timer("compile"):
+                _ext.load()
+        stopped = "budget"
+        eval_every = cfg.max_seconds / max(1, cfg.eval_points)
+        next_eval = (math.floor(self.elapsed / eval_every) + 1) * eval_every if self.curve else 0.0
+        last_ckpt = time.perf_counter()
+        last_progress = 0.0
+        reset_fracs = list(cfg.opacity_reset_fracs)
+        psnr_now = self.curve[-1]["psnr"] if self.curve else None
+        steps_here = 0
+        while True:
+            f = self.frac()
+            if f >= 1.0:
+                stopped = "max_steps" if cfg.max_steps and self.step >= cfg.max_steps else "budget"
+                break
+            ctx.check_cancel()
+            if self.elapsed >= next_eval:
+                psnr_now = self.eval_subset()
+                next_eval += eval_every
+                if cfg.early_stop and self._plateau(f):
+                    stopped = "plateau"
+                    break
+            t_step = time.perf_counter()
+            self.train_step(f)
+            steps_here += 1
+            f_after = self.frac()
+            if (cfg.densify_every and self.step >= cfg.densify_from_step and self.step % cfg.densify_every == 0
+                    and f_after < cfg.densify_until_frac):
+                with self.timer("densify"):
+                    self.densify(f_after)
+            if reset_fracs and self.resets_done < len(reset_fracs) and f_after >= reset_fracs[self.resets_done]:
+                self.reset_opacity()
+                self.resets_done += 1
+            self.elapsed += time.perf_counter() - t_step
+            now = time.perf_counter()
+            if now - last_ckpt >= cfg.checkpoint_seconds:
+                self.checkpoint()
+                last_ckpt = time.perf_counter()
+            if now - last_progress >= 0.5:
+                last_progress = now
+                ctx.progress(f_after, "training", step=self.step, psnr=psnr_now, n_gaussians=self.n,
+                             elapsed=round(self.elapsed, 2))
+        self.stopped = stopped
+        self.steps_here = steps_here
+        psnr_now = self.eval_subset() if (not self.curve or self.curve[-1]["step"] != self.step) else psnr_now
+        self.checkpoint()
+        return self.finish()
+
+    def _plateau(self, f: float) -> bool:
+        c = self.cfg
+        if f < c.densify_until_frac or len(self.curve) < c.plateau_patience + 1:
+            return False
+        recent = [x["psnr"] for x in self.curve[-(c.plateau_patience + 1):]]
+        return max(recent[1:]) - recent[0] < c.plateau_db
+
+    def train_step(self, f: float) -> None:
+        cfg, tm = self.cfg, self.timer
+        p = self.params
+        scale = self.res_scale(f)
+        with tm("data"):
+            cams, imgs = self.views.level(scale)
+            if not self.perm:
+                self.perm = list(range(len(cams)))
+                self.pyrng.shuffle(self.perm)
+            i = self.perm.pop()
+            cam, gt = cams[i], imgs[i].to(self.dev)
+            camt = CamT.from_camera(cam, self.dev)
+            bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
+            self.opt.lrs["means"] = self.lr_means(f)
+        deg = self.sh_degree(f)
+        image, info = render(p, camt, self.backend, bg, deg, timer=tm)
+        with tm("loss"):
+            l1 = (image - gt).abs().mean()
+            loss = l1
+            if cfg.ssim_weight > 0 and f >= cfg.ssim_from_frac:
+                loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * (1 - ssim_map(image, gt).mean())
+            if cfg.opacity_reg > 0:
+                loss = loss + cfg.opacity_reg * torch.sigmoid(p["opacities"]).mean()
+            if cfg.scale_reg > 0:
+                loss = loss + cfg.scale_reg * torch.exp(p["scales"]).mean()
+        if not torch.isfinite(loss):
+            raise PipelineError("TRAINING_DIVERGED", f"loss is {loss.item()} at step {self.step}",
+                                details={"step": self.step})
+        with tm("backward"):
+            loss.backward()
+        st = info["stats"]
+        tm.add("bin_sort", st.get("bin_s", 0.0))
+        tm.add("raster_fwd_kernel", st.get("raster_s", 0.0))
+        tm.add("raster_bwd_kernel", st.get("raster_bwd_s", 0.0))
+        with tm("densify_stats"):
+            if f < cfg.densify_until_frac and info["means2d"] is not None and info["means2d"].grad is not None:
+                g = info["means2d"].grad.detach()
+                g = torch.stack([g[:, 0] * cam.width * 0.5, g[:, 1] * cam.height * 0.5], dim=-1).norm(dim=-1)
+                vis = info["visible"].to(g.device)
+                self.grad_acc[vis.cpu()] += g[vis].cpu()
+                self.grad_cnt[vis.cpu()] += 1
+        with tm("optimizer"):
+            self.opt.step()
+        self.step += 1
+        self.last_loss = float(loss.detach())
+
+    # -- final evaluation and exports
+    def finish(self) -> dict[str, Any]:
+        cfg, scene, out = self.cfg, self.scene, self.out_dir
+        t0 = time.perf_counter()
+        test = [c.scaled(self.base) if self.base != 1 else c for c in scene.test]
+        final_deg = self.sh_degree(self.frac())
+        ev = evaluate_views(lambda c: self.render_np(c, final_deg), scene, out, cameras=test) if test else {
+            "psnr": None, "ssim": None, "views": [], "n_views": 0}
+        eval_s = time.perf_counter() - t0
+        try:
+            sizes = gexport.export_all(out, model_arrays(self.params), scene)
+        except Exception as e:  # pragma: no cover
+            raise PipelineError("EXPORT_FAILED", f"export failed: {e}") from e
+        prof = dict(self.timer.total)
+        steps = max(1, self.steps_here)
+        per_step = {k: v / steps * 1000 for k, v in prof.items() if k not in ("compile", "eval", "checkpoint")}
+        metrics: dict[str, Any] = {
+            "method": "gaussians", "preset": cfg.preset, "device": self.backend,
+            "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views", 0), "views": ev["views"],
+            "train_seconds": round(self.elapsed, 3), "eval_seconds": round(eval_s, 3),
+            "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget,
+            "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"],
+            "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
+            "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,
+            "sh_degree": final_deg, "threads": torch.get_num_threads(),
+            "profile_ms_per_step": {k: round(v, 3) for k, v in sorted(per_step.items())},
+            "profile_seconds": {k: round(v, 3) for k, v in sorted(prof.items())},
+            "config": cfg.to_dict(),
+        }
+        if self.resumed_from is not None:
+            metrics["resumed_from_step"] = self.resumed_from
+        if ev["psnr"] is not None and ev["psnr"] < cfg.min_psnr:
+            self.ctx.warn(Warning_("LOW_QUALITY", f"held-out PSNR {ev['psnr']:.2f} dB is under the preset's "
+                                                  f"floor of {cfg.min_psnr} dB", details={"psnr": ev["psnr"]}))
+        write_json(out / "eval" / "metrics.json", metrics)
+        self.ctx.progress(1.0, "done", step=self.step, psnr=ev["psnr"], n_gaussians=self.n)
+        return metrics
+
+
+def train(scene: Scene, out_dir: Path, preset: str | None = "balanced", options: dict[str, Any] | None = None,
+          ctx: StageContext | None = None) -> dict[str, Any]:
+    cfg = make_config(preset, options)
+    ctx = ctx or StageContext(out_dir=Path(out_dir))
+    return Trainer(scene, Path(out_dir), cfg, ctx).run()
