@@ -1,6 +1,6 @@
 // @vitest-environment happy-dom
 import { describe, expect, it } from "vitest";
-import type { Options } from "../api/client";
+import type { Option, Options } from "../api/client";
 import { renderOptionsForm } from "./optionsForm";
 
 const doc: Options = {
@@ -68,5 +68,24 @@ describe("renderOptionsForm", () => {
     sel.dispatchEvent(new Event("change"));
     expect(f.element.querySelectorAll("[data-option]")).toHaveLength(5);
     expect(f.value().method).toBe("gaussians");
+  });
+});
+
+describe("option types", () => {
+  it("accepts JSON-Schema style type names and leaves `preset` to the preset selector", () => {
+    const d: Options = { methods: [{ method: "gaussians", presets: [{ name: "preview" }], options: [
+      { name: "preset", type: "string", default: "balanced" },
+      { name: "max_seconds", type: "number" as Option["type"], default: null },
+      { name: "max_gaussians", type: "integer" as Option["type"], default: null, min: 1000 },
+    ] }] };
+    const f = renderOptionsForm(d);
+    expect(f.element.querySelector("[data-option=preset]")).toBeNull();
+    const ms = f.element.querySelector<HTMLInputElement>("[data-option=max_seconds]")!;
+    expect(ms.type).toBe("number");
+    expect(ms.value).toBe("");
+    expect(f.value()).toEqual({ method: "gaussians", preset: "preview" });
+    ms.value = "30.5";
+    f.element.querySelector<HTMLInputElement>("[data-option=max_gaussians]")!.value = "5000";
+    expect(f.value()).toEqual({ method: "gaussians", preset: "preview", options: { max_seconds: 30.5, max_gaussians: 5000 } });
   });
 });

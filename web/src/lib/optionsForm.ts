@@ -12,6 +12,19 @@ export interface OptionsForm {
 
 let uid = 0;
 
+const TYPE_ALIASES: Record<string, Option["type"]> = { integer: "int", number: "float", boolean: "bool", str: "string", enum: "choice" };
+
+/** The option with its type normalised (the server may say integer/number/boolean, JSON-Schema style). */
+export function normaliseOption(opt: Option): Option {
+  const t = TYPE_ALIASES[opt.type as string] ?? opt.type;
+  return t === opt.type ? opt : { ...opt, type: t };
+}
+
+/** Options rendered as fields: `preset` has its own selector. */
+export function formOptions(m: MethodOptions): Option[] {
+  return m.options.filter((o) => o.name !== "preset" && o.name !== "method").map(normaliseOption);
+}
+
 function optionInput(opt: Option, id: string): HTMLElement {
   const common = { id, name: opt.name, "data-option": opt.name, "data-type": opt.type };
   switch (opt.type) {
@@ -92,7 +105,7 @@ export function renderOptionsForm(doc: Options, initialMethod?: string): Options
     if (def?.name) presetSel.value = def.name;
     showPresetHelp();
     clear(optsBox);
-    for (const opt of current.options) {
+    for (const opt of formOptions(current)) {
       const inputId = `pf-opt-${id}-${opt.name}`;
       const input = optionInput(opt, inputId);
       const range = opt.min !== null && opt.min !== undefined || opt.max !== null && opt.max !== undefined
@@ -102,7 +115,7 @@ export function renderOptionsForm(doc: Options, initialMethod?: string): Options
         h("div", { class: "option" }, opt.type === "bool" ? [input, label] : [label, input], opt.help ? h("small", {}, opt.help) : null),
       );
     }
-    details.hidden = current.options.length === 0;
+    details.hidden = formOptions(current).length === 0;
   };
 
   methodSel.addEventListener("change", () => setMethod(methodSel.value));
@@ -117,7 +130,7 @@ export function renderOptionsForm(doc: Options, initialMethod?: string): Options
       if (!current) throw new Error("no methods offered by the server");
       const options: Record<string, unknown> = {};
       const errors: string[] = [];
-      for (const opt of current.options) {
+      for (const opt of formOptions(current)) {
         const el = Array.from(optsBox.querySelectorAll<HTMLInputElement | HTMLSelectElement>("[data-option]")).find(
           (e) => e.dataset.option === opt.name,
         );

@@ -108,3 +108,32 @@ describe("cameras.json", () => {
     expect(s.radius).toBeGreaterThan(0);
   });
 });
+
+import { camerasInFrames, poseToInput, poseToNormalised, similarityParts } from "./orbit";
+describe("frames (normalised ↔ input)", () => {
+  const s = 2.5;
+  const c = Math.cos(0.7), n = Math.sin(0.7);
+  const T = [[s * c, -s * n, 0, 1], [s * n, s * c, 0, -2], [0, 0, s, 0.5], [0, 0, 0, 1]];
+  it("splits a similarity", () => {
+    const p = similarityParts(T);
+    expect(p.s).toBeCloseTo(s);
+    close(p.t, [1, -2, 0.5]);
+  });
+  it("round-trips a pose and keeps its rotation orthonormal", () => {
+    const pose = lookAt([0.3, -0.4, 1.2], [0, 0, 0], [0, -1, 0]);
+    const inp = poseToInput(pose, T);
+    expectRotation(inp);
+    close(poseAxes(inp).c, [s * (c * 0.3 + n * 0.4) + 1, s * (n * 0.3 - c * 0.4) - 2, s * 1.2 + 0.5]);
+    close(poseToNormalised(inp, T), pose);
+  });
+  it("gives both frames from either kind of cameras.json", () => {
+    const pose = lookAt([0.3, -0.4, 1.2], [0, 0, 0], [0, -1, 0]);
+    const inp = poseToInput(pose, T);
+    const a = camerasInFrames({ cameras: [{ c2w: pose }], to_input: T });
+    close(flattenPose(a.input![0].c2w), inp);
+    const b = camerasInFrames({ frame: "input", cameras: [{ c2w: inp }], to_input: T });
+    close(flattenPose(b.normalised![0].c2w), pose);
+    expect(camerasInFrames({ frame: "input", cameras: [{ c2w: inp }] }).normalised).toBeNull();
+    expect(camerasInFrames({ cameras: [{ c2w: pose }] }).input).toBeNull();
+  });
+});

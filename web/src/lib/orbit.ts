@@ -187,3 +187,59 @@ export function orbitFromCameras(cameras: CameraEntry[], fallbackFov = 50): Orbi
 export function defaultOrbit(): OrbitState {
   return { target: [0, 0, 0], radius: 3, azimuth: 0, elevation: 0.3, up: [0, -1, 0], fov: 50 };
 }
+
+/** Splits a similarity 4×4 (row-major or nested) into scale, rotation (row-major 3×3) and translation. */
+export function similarityParts(T: number[][] | number[]): { s: number; R: number[]; t: Vec3 } {
+  const m = flattenPose(T);
+  const A = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+  const det = A[0] * (A[4] * A[8] - A[5] * A[7]) - A[1] * (A[3] * A[8] - A[5] * A[6]) + A[2] * (A[3] * A[7] - A[4] * A[6]);
+  const s = Math.cbrt(det);
+  if (!(Math.abs(s) > 1e-12)) throw new Error("singular similarity");
+  return { s, R: A.map((v) => v / s), t: [m[3], m[7], m[11]] };
+}
+
+function mul3(A: number[], B: number[]): number[] {
+  const out = new Array(9).fill(0);
+  for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) for (let k = 0; k < 3; k++) out[i * 3 + j] += A[i * 3 + k] * B[k * 3 + j];
+  return out;
+}
+const transpose3 = (A: number[]) => [A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8]];
+const apply3 = (A: number[], v: Vec3): Vec3 => [
+  A[0] * v[0] + A[1] * v[1] + A[2] * v[2], A[3] * v[0] + A[4] * v[1] + A[5] * v[2], A[6] * v[0] + A[7] * v[1] + A[8] * v[2]];
+
+function compose(Rc: number[], c: Vec3): Mat4 {
+  return [Rc[0], Rc[1], Rc[2], c[0], Rc[3], Rc[4], Rc[5], c[1], Rc[6], Rc[7], Rc[8], c[2], 0, 0, 0, 1];
+}
+const rot = (m: Mat4) => [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+
+/** A camera pose in the normalised frame moved to the input frame by `toInput` (x_in = s R x + t). */
+export function poseToInput(pose: Mat4, toInput: number[][] | number[]): Mat4 {
+  const { s, R, t } = similarityParts(toInput);
+  return compose(mul3(R, rot(pose)), add(scale(apply3(R, poseAxes(pose).c), s), t));
+}
+
+/** The inverse of poseToInput: an input-frame camera pose in the normalised frame. */
+export function poseToNormalised(pose: Mat4, toInput: number[][] | number[]): Mat4 {
+  const { s, R, t } = similarityParts(toInput);
+  const Rt = transpose3(R);
+  return compose(mul3(Rt, rot(pose)), scale(apply3(Rt, sub(poseAxes(pose).c, t)), 1 / s));
+}
+
+export interface CamerasDoc {
+  cameras?: CameraEntry[];
+  frame?: string; // "input" or absent/"normalised"
+  to_input?: number[][];
+}
+
+/**
+ * Cameras of a cameras.json in both frames: `normalised` for the render API (server-side frames) and
+ * `input` for the exported splat/mesh (client-side views). Null where the document cannot tell.
+ */
+export function camerasInFrames(doc: CamerasDoc): { normalised: CameraEntry[] | null; input: CameraEntry[] | null } {
+  const cams = doc.cameras ?? [];
+  const isInput = doc.frame === "input";
+  const T = doc.to_input;
+  const map = (f: (m: Mat4) => Mat4) => cams.map((c) => ({ ...c, c2w: f(flattenPose(c.c2w)) }));
+  if (isInput) return { input: cams, normalised: T ? map((m) => poseToNormalised(m, T)) : null };
+  return { normalised: cams, input: T ? map((m) => poseToInput(m, T)) : null };
+}

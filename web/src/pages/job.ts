@@ -4,6 +4,7 @@ import { clear, h } from "../lib/dom";
 import { MODEL_BYTES_KEYS, TRAIN_SECONDS_KEYS, curveOf, formatBytes, formatDuration, formatTime, pickNumber } from "../lib/format";
 import { errorBox, progressCell, psnrOf, stateBadge } from "../lib/jobUi";
 import { TERMINAL, watchJob } from "../lib/liveJob";
+import { eventPayload } from "../lib/sse";
 import { go } from "../main";
 
 const MAX_LOG = 200_000;
@@ -16,6 +17,7 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
   const conn = h("small", { class: "muted", "data-testid": "connection" });
   const head = h("div", { class: "card" });
   const actions = h("div", { class: "row" });
+  const progressMsg = h("p", { class: "muted", "data-testid": "progress-message", "aria-live": "polite" });
   const errorSlot = h("div");
   const curve = h("div", { "data-testid": "psnr-curve" });
   const metrics = h("div");
@@ -23,7 +25,7 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
   const log = h("pre", { class: "log", "data-testid": "log", tabindex: 0, "aria-label": "Job log" });
   const actionMsg = h("p", { role: "alert", class: "error" });
   root.append(
-    title, conn, head, errorSlot, actions, actionMsg,
+    title, conn, head, progressMsg, errorSlot, actions, actionMsg,
     h("div", { class: "grid2" },
       h("section", { class: "card" }, h("h2", {}, "Held-out PSNR over time"), curve),
       h("section", { class: "card" }, h("h2", {}, "Metrics"), metrics)),
@@ -125,9 +127,17 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
     stop = watchJob(job, {
       onJob: (j) => alive && render(j),
       onLog: appendLog,
+      onEvent: (ev) => {
+        if (ev.event !== "progress") return;
+        const p = eventPayload(ev) as { stage?: string; progress?: number; message?: string } | null;
+        if (p && typeof p === "object" && p.message) progressMsg.textContent = `${p.stage ?? ""} ${Math.round((p.progress ?? 0) * 100)}% · ${p.message}`;
+      },
       onConnection: (c) => {
         conn.textContent = c === "live" ? "● live" : c === "done" ? "" : c;
-        if (c === "done") void loadLog();
+        if (c === "done") {
+          progressMsg.textContent = "";
+          void loadLog();
+        }
       },
     });
   };

@@ -158,19 +158,19 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
   const setResult = (row: Row, r: FileResult) => {
     row.done = true;
     row.bar.value = 1;
-    row.li.classList.add(r.accepted ? "accepted" : "rejected");
+    row.li.classList.add(r.accepted ? "ok" : "rejected");
     row.li.dataset.state = r.accepted ? "accepted" : "rejected";
     row.status.textContent = r.accepted ? "accepted" : "rejected";
-    row.status.className = r.accepted ? "accepted" : "rejected";
+    row.status.className = r.accepted ? "st accepted" : "st rejected";
     if (!r.accepted) row.why.textContent = [r.code, r.reason].filter(Boolean).join(": ") || "rejected";
     else if (r.image) row.why.textContent = `${r.image.width}×${r.image.height}`;
   };
 
   const addRow = (file: File): Row => {
     const bar = h("progress", { max: 1, value: 0, "aria-label": `Upload progress of ${file.name}` });
-    const status = h("span", { class: "muted" }, "waiting");
+    const status = h("span", { class: "st muted" }, "waiting");
     const why = h("span", { class: "why", "data-testid": "reason" });
-    const li = h("li", { "data-name": file.name, "data-state": "pending" }, h("span", { class: "name", title: file.name }, file.name, " ", h("small", {}, formatBytes(file.size))), bar, status, why);
+    const li = h("li", { "data-name": file.name, "data-state": "pending" }, h("span", { class: "name", title: file.name }, file.name, " ", h("small", {}, formatBytes(file.size))), why, bar, status);
     list.append(li);
     const row = { file, li, bar, status, why, done: false };
     rows.push(row);
@@ -209,7 +209,7 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
       row.li.dataset.state = "rejected";
       row.li.classList.add("rejected");
       row.status.textContent = "failed";
-      row.status.className = "rejected";
+      row.status.className = "st rejected";
       const e = err as { code?: string; message?: string; hint?: string };
       row.why.textContent = [e.code, e.message, e.hint].filter(Boolean).join(": ");
     }

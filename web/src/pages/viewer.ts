@@ -2,7 +2,7 @@ import { api, artifactUrl, getRaw, ok, type Artifact, type Job } from "../api/cl
 import { clear, h } from "../lib/dom";
 import { formatBytes } from "../lib/format";
 import { TERMINAL, watchJob } from "../lib/liveJob";
-import { defaultOrbit, orbitFromCameras, type CameraEntry, type OrbitState } from "../lib/orbit";
+import { camerasInFrames, defaultOrbit, orbitFromCameras, type CamerasDoc, type OrbitState } from "../lib/orbit";
 import { StreamView } from "../lib/streamView";
 
 type Tab = "stream" | "splat" | "mesh";
@@ -24,15 +24,21 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
   let job: Job = await ok(api.GET("/api/v1/jobs/{job_id}", { params: { path: { job_id: id } } }));
   const artifacts = await ok(api.GET("/api/v1/jobs/{job_id}/artifacts", { params: { path: { job_id: id } } })).then((l) => l.items).catch(() => [] as Artifact[]);
 
-  let orbit: OrbitState = defaultOrbit();
+  // The render API takes poses in the scene's normalised frame; exported splats and meshes are in the
+  // input frame. cameras.json says which frame it is in (`frame`) and how to convert (`to_input`).
+  let orbit: OrbitState = defaultOrbit(); // normalised frame, for server-rendered frames
+  let orbitInput: OrbitState = defaultOrbit(); // input frame, for client-side splat/mesh views
   const camArt = findArtifact(artifacts, "cameras", "cameras.json");
   let camNote = "No cameras.json: starting from a default view.";
   if (camArt) {
     try {
-      const doc = (await (await getRaw(artifactUrl(id, camArt.name))).json()) as { cameras?: CameraEntry[] };
+      const doc = (await (await getRaw(artifactUrl(id, camArt.name))).json()) as CamerasDoc;
       if (doc.cameras?.length) {
-        orbit = orbitFromCameras(doc.cameras);
+        const fr = camerasInFrames(doc);
+        orbit = orbitFromCameras(fr.normalised ?? doc.cameras);
+        orbitInput = orbitFromCameras(fr.input ?? doc.cameras);
         camNote = `Starting at camera ${doc.cameras.find((c) => !c.split || c.split === "train")?.name ?? doc.cameras[0].name ?? 0} of ${doc.cameras.length}.`;
+        if (!fr.normalised) camNote += " (cameras.json is in the input frame without to_input: the streamed view may be off.)";
       }
     } catch (err) {
       camNote = `cameras.json unreadable (${(err as Error).message}); default view.`;
@@ -115,7 +121,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     try {
       const bytes = await (await getRaw(artifactUrl(id, art.name))).arrayBuffer();
       if (my !== token) return;
-      const v = tab === "splat" ? await lib.splatView(box, bytes, orbit) : await lib.meshView(box, bytes, orbit);
+      const v = tab === "splat" ? await lib.splatView(box, bytes, orbitInput) : await lib.meshView(box, bytes, orbitInput);
       if (my !== token) {
         v.dispose();
         return;
