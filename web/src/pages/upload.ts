@@ -12,6 +12,12 @@ const BATCH_FILES = 6;
 const BATCH_BYTES = 8 * 1024 * 1024;
 const CONCURRENCY = 2;
 
+/** Chunking limits; localStorage `photofield.chunkBytes` overrides both (to exercise resumable uploads). */
+function chunkLimits(): { threshold: number; part: number } {
+  const o = Number(localStorage.getItem("photofield.chunkBytes"));
+  return o >= 65536 ? { threshold: o, part: o } : { threshold: CHUNK_THRESHOLD, part: PART_SIZE };
+}
+
 interface XhrResult {
   status: number;
   text: string;
@@ -232,14 +238,15 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
   const runBatch = async (batch: Row[]) => {
     const s = await ensureScene();
     for (const r of batch) r.status.textContent = "uploading";
-    if (batch.length === 1 && batch[0].file.size >= CHUNK_THRESHOLD) {
+    const limits = chunkLimits();
+    if (batch.length === 1 && batch[0].file.size >= limits.threshold) {
       const row = batch[0];
       // One chunked upload at a time (parts go in order; resumable after a reload).
       const p = chunkChain.then(async () => {
         row.status.textContent = "uploading (resumable)";
         const { result } = await uploadChunked(s.id, row.file, chunkTransport(s, row.file), localStorage, (sent, total) => {
           row.bar.value = total ? sent / total : 0;
-        }, PART_SIZE);
+        }, limits.part);
         applyResult(batch, result);
       });
       chunkChain = p.catch(() => {});
@@ -298,7 +305,7 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
     };
     for (const f of files) {
       const row = addRow(f);
-      if (f.size >= CHUNK_THRESHOLD || fileIsVideoOrZip(f)) {
+      if (f.size >= chunkLimits().threshold || fileIsVideoOrZip(f)) {
         queue.push([row]);
         continue;
       }
