@@ -51,6 +51,7 @@ paths:
       responses:
         "200": {description: Info, content: {application/json: {schema: {$ref: "#/components/schemas/Info"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
   /api/v1/options:
     get:
       tags: [operations]
@@ -59,6 +60,7 @@ paths:
       responses:
         "200": {description: Options, content: {application/json: {schema: {$ref: "#/components/schemas/Options"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
   /api/v1/workers:
     get:
       tags: [operations]
@@ -67,6 +69,7 @@ paths:
       responses:
         "200": {description: Workers, content: {application/json: {schema: {$ref: "#/components/schemas/WorkerList"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "403": {$ref: "#/components/responses/Problem"}
   /api/v1/queue:
     get:
@@ -76,6 +79,7 @@ paths:
       responses:
         "200": {description: Queue, content: {application/json: {schema: {$ref: "#/components/schemas/Queue"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "403": {$ref: "#/components/responses/Problem"}
   /api/v1/scenes:
     post:
@@ -88,6 +92,7 @@ paths:
       responses:
         "201": {description: Created, content: {application/json: {schema: {$ref: "#/components/schemas/Scene"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
     get:
       tags: [scenes]
@@ -99,6 +104,7 @@ paths:
       responses:
         "200": {description: Scenes, content: {application/json: {schema: {$ref: "#/components/schemas/SceneList"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/scenes/{scene_id}:
     parameters: [{$ref: "#/components/parameters/SceneId"}]
@@ -109,6 +115,7 @@ paths:
       responses:
         "200": {description: Scene, content: {application/json: {schema: {$ref: "#/components/schemas/SceneDetail"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
     delete:
@@ -118,6 +125,7 @@ paths:
       responses:
         "204": {description: Deleted}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/scenes/{scene_id}/images:
@@ -139,6 +147,7 @@ paths:
       responses:
         "200": {description: Per-file results, content: {application/json: {schema: {$ref: "#/components/schemas/UploadResult"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
@@ -156,6 +165,7 @@ paths:
       responses:
         "200": {description: Matching result, content: {application/json: {schema: {$ref: "#/components/schemas/PosesResult"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/scenes/{scene_id}/uploads:
@@ -170,6 +180,7 @@ paths:
       responses:
         "201": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
@@ -183,6 +194,7 @@ paths:
       responses:
         "200": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/uploads/{upload_id}/parts/{part}:
@@ -199,6 +211,7 @@ paths:
       responses:
         "200": {description: Upload session, content: {application/json: {schema: {$ref: "#/components/schemas/UploadSession"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
@@ -212,6 +225,7 @@ paths:
       responses:
         "200": {description: Per-file results, content: {application/json: {schema: {$ref: "#/components/schemas/UploadResult"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
@@ -244,6 +258,7 @@ paths:
       responses:
         "200": {description: Jobs, content: {application/json: {schema: {$ref: "#/components/schemas/JobList"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}:
     parameters: [{$ref: "#/components/parameters/JobId"}]
@@ -254,6 +269,7 @@ paths:
       responses:
         "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
     delete:
@@ -263,6 +279,7 @@ paths:
       responses:
         "204": {description: Deleted}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
@@ -275,6 +292,7 @@ paths:
       responses:
         "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
@@ -287,6 +305,7 @@ paths:
       responses:
         "200": {description: Job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
@@ -301,6 +320,7 @@ paths:
       responses:
         "200": {description: SSE stream, content: {text/event-stream: {schema: {type: string}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/log:
@@ -312,6 +332,7 @@ paths:
       responses:
         "200": {description: Log, content: {text/plain: {schema: {type: string}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/artifacts:
@@ -323,6 +344,7 @@ paths:
       responses:
         "200": {description: Artifacts, content: {application/json: {schema: {$ref: "#/components/schemas/ArtifactList"}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/artifacts/{name}:
@@ -337,6 +359,7 @@ paths:
         "200": {description: The file, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
         "206": {description: Partial content, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "416": {$ref: "#/components/responses/Problem"}
@@ -354,6 +377,7 @@ paths:
       responses:
         "200": {description: JPEG frame, content: {image/jpeg: {schema: {type: string, format: binary}}}}
         "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
@@ -498,7 +522,7 @@ components:
       type: object
       required: [name, size]
       properties:
-        name: {type: string, maxLength: 255}
+        name: {type: string, minLength: 1, maxLength: 255}
         size: {type: integer, minimum: 1}
         part_size: {type: integer, minimum: 65536, maximum: 67108864}
     UploadSession:

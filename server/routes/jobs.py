@@ -19,7 +19,7 @@ from worker.runtime import jobs as jobstate
 from worker.runtime import queue
 from worker.store import Artifact, Image, Job, JobEvent, utcnow
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], responses={429: {}})  # 429: failed-auth rate limit
 
 PRESETS = ("preview", "balanced", "quality", "auto")
 
@@ -46,6 +46,8 @@ def job_json(job: Job) -> dict[str, Any]:
 @router.post("/scenes/{scene_id}/jobs", status_code=201, responses={401: {}, 404: {}, 409: {}, 422: {}, 429: {}})
 def create_job(scene_id: str, body: JobCreate, request: Request, p: Principal = Depends(authenticate)):
     st = state(request)
+    with st.db.session() as s:
+        owned_scene(s, p, scene_id)
     if body.preset not in PRESETS:
         raise Problem(422, f"Unknown preset {body.preset!r}; one of {', '.join(PRESETS)}.", "VALIDATION_ERROR")
     from server.routes.ops import validate_options

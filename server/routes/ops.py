@@ -18,7 +18,7 @@ from worker.store import Job, WorkerRow, utcnow
 from worker.store.db import aware
 
 root = APIRouter(tags=["operations"])
-router = APIRouter(tags=["operations"])
+router = APIRouter(tags=["operations"], responses={429: {}})  # 429: failed-auth rate limit
 
 VERSION = "0.1.0"
 

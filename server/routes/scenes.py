@@ -24,7 +24,7 @@ from worker.runtime import jobs as jobstate
 from worker.storage import safe_name
 from worker.store import Image, Job, Scene, Upload, utcnow
 
-router = APIRouter(tags=["scenes"])
+router = APIRouter(tags=["scenes"], responses={429: {}})  # 429: failed-auth rate limit
 
 
 class SceneCreate(BaseModel):
@@ -277,11 +277,10 @@ def upload_json(u: Upload) -> dict[str, Any]:
              responses={401: {}, 404: {}, 413: {}, 422: {}, 507: {}})
 def create_upload(scene_id: str, body: UploadCreate, request: Request, p: Principal = Depends(authenticate)):
     st = state(request)
-    _precheck(st, request, body.size)
-    if body.size > st.settings.limits.max_request_bytes:
-        raise Problem(413, "The file is larger than the upload limit.", "UPLOAD_TOO_LARGE")
     with st.db.session() as s:
         owned_scene(s, p, scene_id)
+    _precheck(st, request, body.size)
+    with st.db.session() as s:
         u = Upload(scene_id=scene_id, owner_id=p.owner_id, name=body.name, size=body.size, part_size=body.part_size,
                    parts=[], created_at=utcnow())
         s.add(u)
@@ -371,6 +370,8 @@ async def upload_poses(scene_id: str, request: Request, p: Principal = Depends(a
     import math
 
     st = state(request)
+    with st.db.session() as s:
+        owned_scene(s, p, scene_id)
     raw = await request.body()
     if len(raw) > 64 * 1024**2:
         raise Problem(422, "The pose document is larger than 64 MiB.", "POSES_INVALID")
