@@ -76,25 +76,25 @@ PRESETS: dict[str, GaussiansConfig] = {
 }
 
 OPTIONS: list[dict[str, Any]] = [
-    {"name": "preset", "type": "string", "default": "balanced", "choices": list(PRESETS), "min": None,
+    {"name": "preset", "type": "choice", "default": "balanced", "choices": list(PRESETS), "min": None,
      "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (stops "
                           "when held-out quality stops improving)."},
-    {"name": "max_seconds", "type": "number", "default": None, "min": 5, "max": 86_400, "choices": None,
+    {"name": "max_seconds", "type": "float", "default": None, "min": 5, "max": 86_400, "choices": None,
      "help": "Training wall-time budget in seconds (overrides the preset's)."},
-    {"name": "max_gaussians", "type": "integer", "default": None, "min": 1_000, "max": 10_000_000,
+    {"name": "max_gaussians", "type": "int", "default": None, "min": 1_000, "max": 10_000_000,
      "choices": None, "help": "Cap on the number of gaussians (default: a multiple of the SfM point count)."},
-    {"name": "sh_degree", "type": "integer", "default": None, "min": 0, "max": 3, "choices": None,
+    {"name": "sh_degree", "type": "int", "default": None, "min": 0, "max": 3, "choices": None,
      "help": "Spherical-harmonics degree of the view-dependent colour (0 = flat colour)."},
-    {"name": "background", "type": "string", "default": "auto", "choices": ["auto", "white", "black"],
+    {"name": "background", "type": "choice", "default": "auto", "choices": ["auto", "white", "black"],
      "min": None, "max": None, "help": "Background behind the gaussians (auto: the dataset's, e.g. white for "
                                        "NeRF-synthetic)."},
-    {"name": "downscale", "type": "number", "default": 1.0, "min": 1.0, "max": 16.0, "choices": None,
+    {"name": "downscale", "type": "float", "default": 1.0, "min": 1.0, "max": 16.0, "choices": None,
      "help": "Train and evaluate at the input resolution divided by this."},
-    {"name": "resolution", "type": "integer", "default": 0, "min": 0, "max": 8192, "choices": None,
+    {"name": "resolution", "type": "int", "default": 0, "min": 0, "max": 8192, "choices": None,
      "help": "Longest image side in pixels for training and evaluation (0 = input resolution)."},
-    {"name": "seed", "type": "integer", "default": 0, "min": 0, "max": 2**31 - 1, "choices": None,
+    {"name": "seed", "type": "int", "default": 0, "min": 0, "max": 2**31 - 1, "choices": None,
      "help": "Random seed."},
-    {"name": "device", "type": "string", "default": "auto", "choices": ["auto", "cpu", "cuda"], "min": None,
+    {"name": "device", "type": "choice", "default": "auto", "choices": ["auto", "cpu", "cuda"], "min": None,
      "max": None, "help": "auto: CUDA (gsplat) when a GPU is visible, else the native CPU rasterizer."},
 ]
 
