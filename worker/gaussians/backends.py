@@ -173,6 +173,63 @@ class _NativeRaster(torch.autograd.Function):
         return g_m, g_c, g_col, g_o, g_bg, None, None, None, None, None
 
 
+class _FusedRender(torch.autograd.Function):
+    """cpu backend: native projection + SH, native rasterizer, native backward of both."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, sh0, shN, background, cam, sh_degree, stats):
+        from worker.gaussians import _ext
+
+        ext = _ext.load()
+        t0 = time.perf_counter()
+        cam_args = (cam.viewmat.detach().contiguous(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                    NEAR, BLUR)
+        m2, conics, colors, opac, depths, extents = ext.project_forward(
+            means.detach(), quats.detach(), scales.detach(), opacities.detach(), sh0.detach(), shN.detach(),
+            sh_degree, *cam_args)
+        t1 = time.perf_counter()
+        image, final_t, last, offsets, ids, times = ext.rasterize_forward(
+            m2, conics, colors, opac, depths, extents, background.detach(), cam.width, cam.height)
+        ctx.save_for_backward(means, quats, scales, opacities, sh0, shN, background, m2, conics, colors, opac,
+                              extents, offsets, ids, final_t, last)
+        ctx.cam_args = cam_args
+        ctx.sh_degree = sh_degree
+        ctx.stats = stats
+        stats["project_s"] = t1 - t0
+        stats["pairs"] = int(ids.numel())
+        stats["bin_s"], stats["raster_s"] = (float(x) for x in times)
+        stats["visible"] = extents[:, 0] > 0
+        return image
+
+    @staticmethod
+    def backward(ctx, grad_image):
+        from worker.gaussians import _ext
+
+        ext = _ext.load()
+        (means, quats, scales, opacities, sh0, shN, background, m2, conics, colors, opac, extents, offsets, ids,
+         final_t, last) = ctx.saved_tensors
+        cam_args = ctx.cam_args
+        w, h = cam_args[5], cam_args[6]
+        t0 = time.perf_counter()
+        g_m, g_c, g_col, g_o, g_bg, g_abs = ext.rasterize_backward(
+            m2, conics, colors, opac, extents, background.detach(), offsets, ids, final_t, last,
+            grad_image.contiguous(), w, h)
+        t1 = time.perf_counter()
+        gP, gQ, gS, gO, gS0, gSN = ext.project_backward(
+            means.detach(), quats.detach(), scales.detach(), opacities.detach(), sh0.detach(), shN.detach(),
+            ctx.sh_degree, *cam_args, colors, opac, extents, g_m, g_c, g_col, g_o)
+        st = ctx.stats
+        st["raster_bwd_s"] = t1 - t0
+        st["project_bwd_s"] = time.perf_counter() - t1
+        st["means2d_grad"] = g_m
+        st["absgrad"] = g_abs
+        return gP, gQ, gS, gO, gS0, gSN, g_bg, None, None, None
+
+
+NEAR = 0.01
+BLUR = 0.3
+
+
 def rasterize(means2d, conics, colors, opacities, depths, extents, background, width: int, height: int,
               backend: str = "cpu", stats: dict | None = None) -> torch.Tensor:
     """Projected gaussians → H×W×3 image (differentiable in means2d, conics, colors, opacities, background)."""
@@ -191,10 +248,17 @@ def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background:
     if backend == "cuda":
         return _render_gsplat(params, cam, background, sh_degree)
     tm = timer or _NullTimer()
+    if backend == "cpu":
+        stats: dict[str, Any] = {}
+        with tm("render_fwd"):
+            image = _FusedRender.apply(params["means"], params["quats"], params["scales"], params["opacities"],
+                                       params["sh0"], params["shN"], background, cam, sh_degree, stats)
+        return image, {"visible": stats["visible"], "means2d": None, "stats": stats}
     with tm("project"):
         opac = torch.sigmoid(params["opacities"])
         scales = torch.exp(params["scales"])
-        means2d, conics, depths, extents = project(params["means"], params["quats"], scales, opac, cam)
+        means2d, conics, depths, extents = project(params["means"], params["quats"], scales, opac, cam,
+                                                   near=NEAR, blur=BLUR)
         visible = (extents[:, 0] > 0)
         if sh_degree > 0:
             sh = torch.cat([params["sh0"], params["shN"][:, : (sh_degree + 1) ** 2 - 1]], dim=1)
@@ -206,7 +270,7 @@ def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background:
         colors = (colors + 0.5).clamp_min(0.0)
     if means2d.requires_grad:
         means2d.retain_grad()
-    stats: dict[str, Any] = {}
+    stats = {}
     with tm("raster_fwd"):
         image = rasterize(means2d, conics, colors, opac, depths, extents, background, cam.width, cam.height,
                           backend, stats)

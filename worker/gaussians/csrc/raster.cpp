@@ -413,8 +413,26 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 
 int64_t num_threads() { return omp_get_max_threads(); }
 
+// project.cpp
+std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales,
+                                           torch::Tensor opacity_logits, torch::Tensor sh0, torch::Tensor shN,
+                                           int64_t sh_degree, torch::Tensor viewmat, double fx, double fy,
+                                           double cx, double cy, int64_t W, int64_t H, double near, double blur);
+std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales,
+                                            torch::Tensor opacity_logits, torch::Tensor sh0, torch::Tensor shN,
+                                            int64_t sh_degree, torch::Tensor viewmat, double fx, double fy,
+                                            double cx, double cy, int64_t W, int64_t H, double near, double blur,
+                                            torch::Tensor colors, torch::Tensor opacities, torch::Tensor extents,
+                                            torch::Tensor g_means2d, torch::Tensor g_conics, torch::Tensor g_colors,
+                                            torch::Tensor g_opac);
+void adam_step(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, double lr, double b1,
+               double b2, double eps, int64_t t);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("rasterize_forward", &rasterize_forward, "tiled gaussian rasterizer, forward");
   mod.def("rasterize_backward", &rasterize_backward, "tiled gaussian rasterizer, backward");
   mod.def("num_threads", &num_threads);
+  mod.def("project_forward", &project_forward, "EWA projection + SH colour, forward");
+  mod.def("project_backward", &project_backward, "EWA projection + SH colour, backward");
+  mod.def("adam_step", &adam_step, "fused in-place Adam step");
 }
