@@ -10,6 +10,11 @@ from __future__ import annotations
 import hashlib
 import re
 import shutil
+
+# Load the system libz before pycolmap: pycolmap's extension carries its own zlib symbols, and a libz.so.1
+# first loaded as *its* dependency binds deflateInit2_ to them, so every later PNG write (cv2, Pillow)
+# aborts in deflateEnd ("free(): invalid pointer"). Python's zlib module loads libz.so.1 cleanly first.
+import zlib  # noqa: F401  (see above)
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any

@@ -126,7 +126,13 @@ def _load_transforms(where: Path, config: Any):
 def _load_colmap(model_dir: Path, images_root: Path, work_dir: Path, ctx: StageContext):
     import pycolmap
 
-    from worker.sfm.model import check_camera_models, needs_undistortion, orient_and_normalise, rec_to_scene
+    from worker.sfm.model import (
+        check_camera_models,
+        needs_undistortion,
+        orient_and_normalise,
+        rec_to_scene,
+        undistort_reconstruction,
+    )
 
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
@@ -140,18 +146,21 @@ def _load_colmap(model_dir: Path, images_root: Path, work_dir: Path, ctx: StageC
     if missing:
         raise PipelineError("POSES_INVALID", f"{len(missing)} image(s) of the COLMAP model are missing under "
                             f"{img_root}.", details={"missing": missing[:50]})
-    names = {rec.images[i].name: Path(rec.images[i].name).name for i in rec.reg_image_ids()}
+    names = {rec.images[i].name: rec.images[i].name.replace("/", "__") for i in rec.reg_image_ids()}
     if needs_undistortion(rec):
         ctx.progress(0.3, "undistorting images to PINHOLE")
         out = Path(work_dir) / "undistorted"
         if out.exists():
             shutil.rmtree(out)
-        out.mkdir(parents=True)
+        from worker.context import free_cores
+
         try:
-            pycolmap.undistort_images(str(out), str(model_dir), str(img_root), output_type="COLMAP")
-            rec = pycolmap.Reconstruction(str(out / "sparse"))
+            cams, paths, _ = undistort_reconstruction(
+                rec, {n: img_root / n for n in names}, out, threads=max(ctx.threads, free_cores()),
+                on_done=lambda k, n: ctx.check_cancel())
         except Exception as e:  # noqa: BLE001
             raise PipelineError("CAMERA_MODEL_UNSUPPORTED", f"Undistortion of the COLMAP model failed: {e}") from e
-        img_root = out / "images"
-    scene = rec_to_scene(rec, img_root, names, source="colmap")
+        scene = rec_to_scene(rec, out, names, source="colmap", cameras=cams, image_paths=paths)
+    else:
+        scene = rec_to_scene(rec, img_root, names, source="colmap")
     return orient_and_normalise(scene)

@@ -10,6 +10,11 @@ from __future__ import annotations
 import shutil
 import threading
 import time
+
+# Load the system libz before pycolmap: pycolmap's extension carries its own zlib symbols, and a libz.so.1
+# first loaded as *its* dependency binds deflateInit2_ to them, so every later PNG write (cv2, Pillow)
+# aborts in deflateEnd ("free(): invalid pointer"). Python's zlib module loads libz.so.1 cleanly first.
+import zlib  # noqa: F401  (see above)
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -415,27 +420,33 @@ def _common_parent(paths: list[Path]) -> Path:
 
 def _undistort_to_scene(rec, sparse0: Path, image_root: Path, out_dir: Path, names: dict[str, str], ingested,
                         ctx: StageContext, threads: int) -> Scene:
-    import pycolmap
-
-    from worker.sfm.model import check_camera_models, orient_and_normalise, rec_to_scene
+    """Undistort the registered images to PINHOLE (cv2.remap over maps from pycolmap's camera models, the
+    undistorted camera from pycolmap.undistort_camera) into out_dir/images, masks into out_dir/masks."""
+    from worker.sfm.model import (
+        check_camera_models,
+        orient_and_normalise,
+        rec_to_scene,
+        undistort_reconstruction,
+    )
 
     check_camera_models(rec)
-    tmp = out_dir / "undistorted"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    with _Canceller(ctx) as token:
-        pycolmap.undistort_images(str(tmp), str(sparse0), str(image_root), output_type="COLMAP",
-                                  num_threads=threads, cancellation_token=token)
     img_out = out_dir / "images"
-    if img_out.exists():
-        shutil.rmtree(img_out)
-    shutil.move(str(tmp / "images"), str(img_out))
-    urec = pycolmap.Reconstruction(str(tmp / "sparse"))
-    shutil.rmtree(out_dir / "undistorted_sparse", ignore_errors=True)
-    shutil.move(str(tmp / "sparse"), str(out_dir / "undistorted_sparse"))
-    shutil.rmtree(tmp, ignore_errors=True)
-    scene = rec_to_scene(urec, img_out, names, source="sfm")
+    mask_out = out_dir / "masks"
+    for d in (img_out, mask_out):
+        if d.exists():
+            shutil.rmtree(d)
+    by_rel = {str(im.path.relative_to(image_root)): im for im in ingested.images}
+
+    def on_done(k: int, n: int) -> None:
+        ctx.check_cancel()
+        if k % 10 == 0 or k == n:
+            ctx.progress(0.85 + 0.1 * k / n, f"undistorting {k}/{n}")
+
+    cams, paths, masks = undistort_reconstruction(
+        rec, {k: v.path for k, v in by_rel.items()}, img_out, threads,
+        masks={k: v.mask_path for k, v in by_rel.items() if v.mask_path is not None}, out_masks=mask_out,
+        on_done=on_done)
+    scene = rec_to_scene(rec, img_out, names, masks=masks, source="sfm", cameras=cams, image_paths=paths)
     return orient_and_normalise(scene)
 
 

@@ -3,6 +3,10 @@ is oriented (mean camera up -> +z), centred and scaled, with `to_input` mapping 
 
 from __future__ import annotations
 
+# Load the system libz before pycolmap: pycolmap's extension carries its own zlib symbols, and a libz.so.1
+# first loaded as *its* dependency binds deflateInit2_ to them, so every later PNG write (cv2, Pillow)
+# aborts in deflateEnd ("free(): invalid pointer"). Python's zlib module loads libz.so.1 cleanly first.
+import zlib  # noqa: F401  (see above)
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +35,16 @@ def needs_undistortion(rec) -> bool:
 
 
 def rec_to_scene(rec, image_dir: Path, names: dict[str, str] | None = None,
-                 masks: dict[str, str | None] | None = None, source: str = "sfm") -> Scene:
+                 masks: dict[str, str | None] | None = None, source: str = "sfm",
+                 cameras: dict | None = None, image_paths: dict[str, str] | None = None) -> Scene:
     """Scene in the reconstruction's own frame (not yet normalised). `names` maps COLMAP image names to the
-    names reported on cameras (default: the COLMAP name). Cameras must be (SIMPLE_)PINHOLE."""
+    names reported on cameras (default: the COLMAP name). Cameras must be (SIMPLE_)PINHOLE, or be replaced
+    by the (undistorted) pycolmap cameras in `cameras` {camera_id: Camera}; `image_paths` overrides
+    image_dir / name per image."""
     cams: list[Camera] = []
     for iid in sorted(rec.reg_image_ids(), key=lambda i: rec.images[i].name):
         im = rec.images[iid]
-        cam = rec.cameras[im.camera_id]
+        cam = (cameras or {}).get(im.camera_id) or rec.cameras[im.camera_id]
         p = cam.params
         if cam.model_name == "SIMPLE_PINHOLE":
             fx = fy = float(p[0])
@@ -50,7 +57,8 @@ def rec_to_scene(rec, image_dir: Path, names: dict[str, str] | None = None,
         w2c[:3, :4] = im.cam_from_world().matrix()
         c2w = np.linalg.inv(w2c)
         nm = (names or {}).get(im.name, Path(im.name).name)
-        cams.append(Camera(nm, str(Path(image_dir) / im.name), int(cam.width), int(cam.height), fx, fy, cx, cy,
+        path = (image_paths or {}).get(im.name) or str(Path(image_dir) / im.name)
+        cams.append(Camera(nm, path, int(cam.width), int(cam.height), fx, fy, cx, cy,
                            c2w.tolist(), "train", (masks or {}).get(im.name)))
     if rec.num_points3D():
         pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64)
@@ -154,3 +162,68 @@ def validate_scene(scene: Scene, what: str) -> None:
             raise PipelineError("POSES_INVALID", f"{what}: cameras are not distinct "
                                 f"({scene.cameras[i].name} and {scene.cameras[j].name} have the same pose).",
                                 details={"cameras": [scene.cameras[i].name, scene.cameras[j].name]})
+
+
+def undistort_maps(cam):
+    """(PINHOLE pycolmap camera, map_x, map_y) for cv2.remap from the distorted image of `cam`."""
+    import pycolmap
+
+    if cam.model_name in PINHOLE_MODELS:
+        return cam, None, None
+    und = pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
+    W, H = int(und.width), int(und.height)
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float64) + 0.5, np.arange(H, dtype=np.float64) + 0.5)
+    pix = np.stack([xs.ravel(), ys.ravel()], 1)
+    rays = und.cam_from_img(pix)
+    rays = np.concatenate([rays, np.ones((len(rays), 1))], 1)
+    dist = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # COLMAP pixel centres are at +0.5
+    mx = dist[:, 0].reshape(H, W).astype(np.float32)
+    my = dist[:, 1].reshape(H, W).astype(np.float32)
+    return und, mx, my
+
+
+def undistort_file(src: Path, dst: Path, mx, my, nearest: bool = False) -> None:
+    import cv2
+
+    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FileNotFoundError(str(src))
+    if mx is not None:
+        img = cv2.remap(img, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(dst), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+
+
+def undistort_reconstruction(rec, sources: dict[str, Path], out_images: Path, threads: int = 1,
+                             masks: dict[str, Path] | None = None, out_masks: Path | None = None,
+                             on_done=None) -> tuple[dict, dict[str, str], dict[str, str]]:
+    """Undistort every registered image of `rec` (COLMAP name -> source file in `sources`) to PINHOLE PNGs
+    in out_images (named after the source's stem). Returns ({camera_id: PINHOLE camera},
+    {COLMAP name: image path}, {COLMAP name: mask path})."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    maps = {cid: undistort_maps(cam) for cid, cam in rec.cameras.items()}
+    out_images.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    paths: dict[str, str] = {}
+    mpaths: dict[str, str] = {}
+    for iid in rec.reg_image_ids():
+        im = rec.images[iid]
+        src = Path(sources[im.name])
+        _, mx, my = maps[im.camera_id]
+        flat = Path(im.name.replace("/", "__")).stem
+        dst = out_images / (flat + ".png")
+        paths[im.name] = str(dst)
+        jobs.append((src, dst, mx, my, False))
+        if masks and masks.get(im.name) is not None and out_masks is not None:
+            mdst = out_masks / (flat + ".png")
+            mpaths[im.name] = str(mdst)
+            jobs.append((Path(masks[im.name]), mdst, mx, my, True))
+    done = 0
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        for _ in pool.map(lambda j: undistort_file(*j), jobs):
+            done += 1
+            if on_done is not None:
+                on_done(done, len(jobs))
+    return {cid: m[0] for cid, m in maps.items()}, paths, mpaths
