@@ -51,7 +51,8 @@ export class StreamView {
     this.ro.observe(this.element);
     this.tickTimer = setInterval(() => {
       this.sched.tick();
-      if (this.opts.live?.() && !this.moving && !this.sched.inflight) this.requestFrame();
+      // Over the WebSocket the server re-renders on each new checkpoint by itself; over HTTP, ask again.
+      if (this.mode === "http" && this.opts.live?.() && !this.moving && !this.sched.inflight) this.requestFrame();
       this.drawHud();
     }, 2500);
     this.connect();

@@ -4,7 +4,7 @@ import { formatDuration, formatTime } from "../lib/format";
 import { progressCell, psnrOf, stateBadge } from "../lib/jobUi";
 import { TERMINAL, watchJob } from "../lib/liveJob";
 
-const MAX_LIVE = 4;
+const MAX_LIVE = 3; // each is a long-lived connection; browsers allow ~6 per host over HTTP/1.1
 
 export async function jobsPage(root: HTMLElement): Promise<() => void> {
   const q = new URLSearchParams(location.hash.split("?")[1] ?? "");
