@@ -53,6 +53,7 @@ def revoke_token(db: Database, token_id: str) -> bool:
         if t is None:
             return False
         t.revoked_at = utcnow()
+        _forget_cached(t.token_hash)
         return True
 
 
@@ -114,10 +115,41 @@ def authenticate(request: Request) -> Principal:
     return principal
 
 
+_CACHE_SECONDS = 2.0  # a revocation made by another process (the CLI) takes effect within this
+_cache: dict[str, tuple[float, Principal]] = {}
+_cache_lock = threading.Lock()
+
+
 def lookup(db: Database, secret: str) -> Principal | None:
+    key = hash_token(secret)
+    now = time.monotonic()
+    with _cache_lock:
+        hit = _cache.get(key)
+        if hit and now - hit[0] < _CACHE_SECONDS:
+            return hit[1]
+    principal = _lookup_db(db, key)
+    with _cache_lock:
+        if principal is None:
+            _cache.pop(key, None)
+        else:
+            if len(_cache) > 10_000:
+                _cache.clear()
+            _cache[key] = (now, principal)
+    return principal
+
+
+def _forget_cached(token_hash: str | None = None) -> None:
+    with _cache_lock:
+        if token_hash is None:
+            _cache.clear()
+        else:
+            _cache.pop(token_hash, None)
+
+
+def _lookup_db(db: Database, key: str) -> Principal | None:
     with db.session() as s:
         row = s.execute(select(Token, Owner).join(Owner, Token.owner_id == Owner.id)
-                        .where(Token.token_hash == hash_token(secret), Token.revoked_at.is_(None))).first()
+                        .where(Token.token_hash == key, Token.revoked_at.is_(None))).first()
         if row is None:
             return None
         token, owner = row

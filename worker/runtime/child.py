@@ -98,6 +98,11 @@ def _memory_budget(budget: int | None) -> int:
 
 
 def main(job_id: str) -> int:
+    # Jobs are batch work: let the API and the stream stay responsive on the same cores.
+    try:
+        os.nice(10)
+    except OSError:
+        pass
     settings = get_settings()
     db = Database(settings.db_url)
     storage = Storage(settings.data_dir)
