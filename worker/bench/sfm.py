@@ -175,6 +175,7 @@ def run_case(case: dict[str, Any], out: Path, sfm_config=None, threads: int = 0)
         row.update(registered=rep.get("registered", 0), total=rep.get("total"), matcher=rep.get("matcher"),
                    mapper=rep.get("mapper"), mean_reproj_px=rep.get("mean_reproj_error"),
                    components=rep.get("components"), timings=rep.get("timings", {}),
+                   cpu_seconds=rep.get("cpu_seconds", {}),
                    mapping_attempts=[(a["mapper"], a["registered"]) for a in rep.get("mapping", [])])
         row["warnings"] = sorted({w["code"] for w in rep.get("warnings", [])})
     if "gt" in case:
@@ -302,7 +303,7 @@ def _machine() -> dict[str, Any]:
 
 CSV_FIELDS = ["dataset", "status", "registered", "total", "matcher", "mapper", "mean_reproj_px", "components",
               "rot_err_median_deg", "rot_err_max_deg", "centre_err_median_rel", "focal_err_median_rel",
-              "ingest_s", "features_s", "matching_s", "mapping_s", "undistort_s", "wall_s", "meets_target",
+              "ingest_s", "features_s", "matching_s", "mapping_s", "undistort_s", "wall_s", "sfm_cpu_s", "meets_target",
               "colmap_status", "colmap_registered", "colmap_rot_err_median_deg", "colmap_wall_s",
               "time_ratio_vs_colmap"]
 
@@ -320,7 +321,8 @@ def _flat(r: dict[str, Any]) -> dict[str, Any]:
         "focal_err_median_rel": _r(g.get("focal_err_median_rel"), 5), "ingest_s": r.get("ingest_s"),
         "features_s": t.get("features"), "matching_s": t.get("matching"),
         "mapping_s": round(sum(v for k, v in t.items() if k.startswith("mapping")), 3) if t else None,
-        "undistort_s": t.get("undistort"), "wall_s": r.get("wall_s"), "meets_target": r.get("meets_target"),
+        "undistort_s": t.get("undistort"), "wall_s": r.get("wall_s"),
+        "sfm_cpu_s": r.get("cpu_seconds", {}).get("total"), "meets_target": r.get("meets_target"),
         "colmap_status": c.get("status"), "colmap_registered": c.get("registered"),
         "colmap_rot_err_median_deg": _r(c.get("rot_err_median_deg"), 3), "colmap_wall_s": c.get("wall_s"),
         "time_ratio_vs_colmap": r.get("time_ratio_vs_colmap"),

@@ -28,8 +28,12 @@ from worker.scene import Scene
 @dataclass
 class SfmConfig:
     feature_max_size: int = 1600  # long side (px) features are extracted at (0: the working copy's size)
-    max_features: int = 8192
+    max_features: int = 4096  # matching cost grows with its square; 4096 suffices on every shared set
+    first_octave: str = "auto"  # "auto": -1 (upsampled, more small features) below 1000 px long side, else 0
     peak_threshold: float = 0.0066667  # SIFT contrast threshold (COLMAP's default 0.02/3)
+    low_texture: str = "no"  # "yes": extract on contrast-equalised (CLAHE) copies with a 4x lower SIFT
+    # threshold; "auto": when pre-flight finds the set textureless (median FAST corners < 300). Not the
+    # default: on dino it gives more keypoints but no better registration, at 20x the matching time.
     camera_model: str = "SIMPLE_RADIAL"  # one camera per camera_key (device + resolution + focal)
     refine_principal_point: str = "auto"  # "auto": when >= 10 images share a camera | "yes" | "no"
     matcher: str = "auto"  # auto | exhaustive | sequential | retrieval
@@ -52,9 +56,9 @@ class SfmConfig:
 
 
 PRESETS: dict[str, SfmConfig] = {
-    "preview": SfmConfig(feature_max_size=1024, max_features=4096, fallback=False),
+    "preview": SfmConfig(feature_max_size=1024, max_features=2048, fallback=False),
     "balanced": SfmConfig(),
-    "quality": SfmConfig(feature_max_size=2400, max_features=16384, guided_matching=True),
+    "quality": SfmConfig(feature_max_size=2400, max_features=8192, first_octave="-1", guided_matching=True),
 }
 PRESETS["auto"] = PRESETS["balanced"]
 PRESETS["default"] = PRESETS["balanced"]
@@ -139,9 +143,48 @@ def _camera_params(model: str, w: int, h: int, f: float) -> str:
 
 # ------------------------------------------------------------------------------------------------ stages
 
+def _is_low_texture(ingested, config: SfmConfig) -> bool:
+    if config.low_texture in ("yes", "no"):
+        return config.low_texture == "yes"
+    import numpy as np
+
+    feats = [im.stats.get("features") for im in ingested.images if im.stats.get("features") is not None]
+    return bool(feats) and float(np.median(feats)) < 300
+
+
+def _enhanced_copies(ingested, image_root: Path, dst_root: Path, threads: int) -> None:
+    """Contrast-equalised (CLAHE on luminance) copies for feature extraction only."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    clahe_args = {"clipLimit": 3.0, "tileGridSize": (8, 8)}
+
+    def one(im) -> None:
+        img = cv2.imread(str(im.path), cv2.IMREAD_COLOR)
+        lab = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)
+        lab[..., 0] = cv2.createCLAHE(**clahe_args).apply(lab[..., 0])
+        out = dst_root / im.path.relative_to(image_root)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out), cv2.cvtColor(lab, cv2.COLOR_LAB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+
+    if dst_root.exists():
+        shutil.rmtree(dst_root)
+    dst_root.mkdir(parents=True)
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        list(pool.map(one, ingested.images))
+
+
 def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageContext, threads: int) -> dict:
     import numpy as np
     import pycolmap
+
+    low = _is_low_texture(ingested, config)
+    info: dict[str, Any] = {"cameras": [], "low_texture": low}
+    src_root = image_root
+    if low:
+        src_root = Path(db).parent / "extract_images"
+        _enhanced_copies(ingested, image_root, src_root, threads)
 
     groups: dict[str, list] = {}
     for im in ingested.images:
@@ -152,8 +195,11 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
     long_side = max(max(im.width, im.height) for im in ingested.images)
     opts.max_image_size = config.feature_max_size if config.feature_max_size > 0 else long_side
     opts.sift.max_num_features = config.max_features
-    opts.sift.peak_threshold = config.peak_threshold
-    info = {"cameras": []}
+    opts.sift.peak_threshold = config.peak_threshold / (4.0 if low else 1.0)
+    work_side = min(long_side, opts.max_image_size) if opts.max_image_size > 0 else long_side
+    opts.sift.first_octave = (-1 if work_side < 1000 else 0) if config.first_octave == "auto" else int(config.first_octave)
+    info["first_octave"] = opts.sift.first_octave
+    info["peak_threshold"] = opts.sift.peak_threshold
     done = 0
     for key, ims in groups.items():
         ctx.check_cancel()
@@ -168,13 +214,21 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
             reader.mask_path = str(masks[0].mask_path.parent)
         names = [str(im.path.relative_to(image_root)) for im in ims]
         with _Canceller(ctx) as token:
-            pycolmap.extract_features(str(db), str(image_root), image_names=names,
+            pycolmap.extract_features(str(db), str(src_root), image_names=names,
                                       camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                       extraction_options=opts, device=pycolmap.Device.cpu, cancellation_token=token)
         done += len(ims)
         info["cameras"].append({"key": key, "images": len(ims), "size": [w, h],
                                 "focal_prior_px": float(np.median(priors)) if priors else None})
         ctx.progress(0.05 + 0.25 * done / len(ingested.images), f"features: {done}/{len(ingested.images)} images")
+    if low:
+        shutil.rmtree(src_root, ignore_errors=True)
+    dbh = pycolmap.Database.open(str(db))
+    try:
+        kp = [dbh.num_keypoints_for_image(im.image_id) for im in dbh.read_all_images()]
+    finally:
+        dbh.close()
+    info["keypoints_median"] = int(np.median(kp)) if kp else 0
     return info
 
 
@@ -316,12 +370,20 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
         p.unlink(missing_ok=True)
     names = {str(im.path.relative_to(image_root)): im.name for im in ingested.images}
 
+    cpu: dict[str, float] = {}
+    report["cpu_seconds"] = cpu
+
     def stage(name: str, fn: Callable[[], Any]) -> Any:
+        import resource
+
         t0 = time.perf_counter()
+        c0 = time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
         try:
             return fn()
         finally:
             timings[name] = round(time.perf_counter() - t0, 3)
+            # CPU seconds (all threads, and the mapping child): comparable across machine load
+            cpu[name] = round(time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime - c0, 3)
 
     try:
         ctx.progress(0.02, "extracting features")
@@ -392,6 +454,7 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
             ctx.warn(w)
         report["warnings"] = [w.to_dict() for w in warnings]
         report["timings"]["total"] = round(sum(v for k, v in timings.items() if k != "total"), 3)
+        cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
         write_json(out_dir / "report.json", report)
         shutil.rmtree(out_dir / "mapping", ignore_errors=True)
         ctx.progress(1.0, f"registered {len(reg_names)}/{n}")
