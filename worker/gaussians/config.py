@@ -92,6 +92,8 @@ OPTIONS: list[dict[str, Any]] = [
      "help": "Train and evaluate at the input resolution divided by this."},
     {"name": "resolution", "type": "int", "default": 0, "min": 0, "max": 8192, "choices": None,
      "help": "Longest image side in pixels for training and evaluation (0 = input resolution)."},
+    {"name": "checkpoint_seconds", "type": "float", "default": None, "min": 1, "max": 3600, "choices": None,
+     "help": "Seconds between checkpoints (a job resumes from the last one after a crash)."},
     {"name": "seed", "type": "int", "default": 0, "min": 0, "max": 2**31 - 1, "choices": None,
      "help": "Random seed."},
     {"name": "device", "type": "choice", "default": "auto", "choices": ["auto", "cpu", "cuda"], "min": None,
