@@ -83,7 +83,7 @@ def test_browser_flow(live_server, datasets, tmp_path):
             expect(page.locator("#token")).to_be_visible()
             page.fill("#token", live_server.token)
             shot(page, "signin")
-            page.click("button[type=submit]")
+            page.keyboard.press("Enter")  # keyboard only: the token field has focus
             page.locator("#nav").get_by_role("link", name="Upload").click()
             page.wait_for_url("**/#/upload**")
             page.evaluate("window.__noReload = 'marker'")
@@ -175,6 +175,19 @@ def test_browser_flow(live_server, datasets, tmp_path):
             assert dl.value.suggested_filename == "cameras.json"
             cams = json.loads(path.read_text())
             assert len(cams["cameras"]) == 16
+
+            # Without a WebSocket the viewer falls back to HTTP frames (GET /render).
+            fallback = ctx.new_page()
+            fallback.on("console", lambda m: errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
+            fallback.on("pageerror", lambda e: errors.append(f"pageerror: {e}"))
+            fallback.add_init_script("window.WebSocket = class { constructor() { throw new Error('blocked'); } };")
+            fallback.goto(live_server.url + f"/#/view/{job_id}")
+            fallback.wait_for_function(
+                "() => Number(document.querySelector('[data-testid=stream-canvas]')?.dataset.frames || 0) >= 1",
+                timeout=60_000)
+            assert fallback.locator("[data-testid=hud]").inner_text().startswith("HTTP")
+            assert pixel_spread(fallback, "[data-testid=stream-canvas]")["colours"] > 8
+            fallback.close()
 
             # Compare page and phone width.
             scene_id = page.evaluate(
