@@ -203,3 +203,16 @@ def test_presets_and_config():
     c = config_from("quality", seed=7)
     assert c.seed == 7 and c.max_features == PRESETS["quality"].max_features
     json.dumps(c.to_dict())
+
+
+@pytest.mark.slow
+def test_retrieval_shortlist_for_large_sets(tmp_path):
+    """The shortlist used above `exhaustive_max_images`, forced here on the temple: far fewer pairs."""
+    ctx = ctx_for(tmp_path)
+    ing = ingest(TEMPLE, tmp_path / "ingest", IngestConfig(), ctx)
+    cfg = config_from("balanced", matcher="retrieval", retrieval_neighbors=5, max_features=2048)
+    scene = run_sfm(ing, tmp_path / "sfm", cfg, ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["matcher"] == "retrieval"
+    assert rep["matching"]["pairs"] < 16 * 15 // 2 * 0.6
+    assert len(scene.cameras) >= 14

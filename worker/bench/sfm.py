@@ -213,11 +213,12 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
     ws = out / "colmap_cli"
     shutil.rmtree(ws, ignore_errors=True)
     ws.mkdir(parents=True)
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
     cmd = [exe, "automatic_reconstructor", "--workspace_path", str(ws), "--image_path", str(case["input"]),
            "--dense", "0", "--use_gpu", "0", "--num_threads", str(threads)]
     t0 = time.perf_counter()
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         status = "ok" if p.returncode == 0 else f"exit {p.returncode}"
     except subprocess.TimeoutExpired:
         status = "timeout"
