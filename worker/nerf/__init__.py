@@ -46,7 +46,7 @@ class NerfConfig:
     # optimisation
     lr: float = 1e-2
     lr_final_factor: float = 0.05
-    warmup_steps: int = 30
+    warmup_steps: int = 0
     train_scale: float = 1.0
     max_train_images: int = 0
     # evaluation / checkpoints

@@ -119,7 +119,7 @@ def export_mesh(model, scene: Scene, exports: Path, cfg) -> dict[str, Any]:
     def dens(p: np.ndarray) -> np.ndarray:
         x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)
         with torch.no_grad():
-            return field.density(x01)[0].cpu().numpy()
+            return field.density_only(x01).cpu().numpy()
 
     def col(p: np.ndarray, d: np.ndarray) -> np.ndarray:
         x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)

@@ -78,12 +78,26 @@ class NerfField(nn.Module):
             return kernels.hash_encode_native(x01, self.table, self.offsets_t, self.res_t)
         return kernels.hash_encode_torch(x01, self.table, self.offsets, self.res)
 
+    def _native(self, x: torch.Tensor) -> bool:
+        return self.use_native and x.device.type == "cpu" and kernels.native() is not None
+
+    def weights(self) -> list[torch.Tensor]:
+        return [self.sigma_net[0].weight, self.sigma_net[2].weight, self.color_net[0].weight,
+                self.color_net[2].weight, self.color_net[4].weight]
+
+    def density_only(self, x01: torch.Tensor) -> torch.Tensor:
+        if self._native(x01) and not torch.is_grad_enabled():
+            return kernels.mlp_density_native(self.encode(x01), self.sigma_net[0].weight, self.sigma_net[2].weight)
+        return self.density(x01)[0]
+
     def density(self, x01: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.sigma_net(self.encode(x01))
         sigma = torch.exp(h[:, 0].clamp(-15.0, 15.0))
         return sigma, h
 
     def forward(self, x01: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._native(x01):
+            return kernels.mlp_native(self.encode(x01), sh_encode(dirs), self.weights())
         sigma, h = self.density(x01)
         rgb = torch.sigmoid(self.color_net(torch.cat([h, sh_encode(dirs)], 1)))
         return sigma, rgb

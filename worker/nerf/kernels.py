@@ -213,3 +213,43 @@ def composite_infer(sigma, rgb, dts, counts, T, color, t_thresh: float = 1e-4) -
                                  float(t_thresh))
     else:
         composite_infer_torch(sigma, rgb, dts, counts, T, color, t_thresh)
+
+
+# ----------------------------------------------------------------------------------------- fused MLPs
+def mlp_torch(enc, sh, weights):
+    """Reference of the fused kernel: the field's MLPs on the encoding and SH of the directions."""
+    W1, W2, C1, C2, C3 = weights
+    h = torch.relu(enc @ W1.T) @ W2.T
+    sigma = torch.exp(h[:, 0].clamp(-15.0, 15.0))
+    b = torch.relu(torch.cat([h, sh], 1) @ C1.T)
+    b = torch.relu(b @ C2.T)
+    return sigma, torch.sigmoid(b @ C3.T)
+
+
+class _MLPFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, enc, sh, W1, W2, C1, C2, C3):
+        ws = [W1.detach(), W2.detach(), C1.detach(), C2.detach(), C3.detach()]
+        sigma, rgb = native(required=True).mlp_fwd(enc, sh, ws)
+        ctx.save_for_backward(enc, sh, *ws)
+        return sigma, rgb
+
+    @staticmethod
+    def backward(ctx, g_sigma, g_rgb):
+        enc, sh, *ws = ctx.saved_tensors
+        if g_sigma is None:
+            g_sigma = torch.zeros(enc.shape[0], dtype=enc.dtype)
+        if g_rgb is None:
+            g_rgb = torch.zeros(enc.shape[0], 3, dtype=enc.dtype)
+        d_enc, *gw = native().mlp_bwd(enc, sh, ws, g_sigma, g_rgb)
+        return (d_enc, None, *gw)
+
+
+def mlp_native(enc, sh, weights):
+    if not torch.is_grad_enabled():
+        return native(required=True).mlp_fwd(enc, sh, [w.detach() for w in weights])
+    return _MLPFn.apply(enc, sh, *weights)
+
+
+def mlp_density_native(enc, W1, W2):
+    return native(required=True).mlp_density(enc, W1.detach(), W2.detach())

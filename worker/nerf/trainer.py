@@ -53,7 +53,7 @@ class Model:
         self.bg = torch.tensor(bg, dtype=torch.float32, device=device)
 
     def density01(self, x01: torch.Tensor) -> torch.Tensor:
-        return self.field.density(x01)[0]
+        return self.field.density_only(x01)
 
     def render(self, cam: Camera) -> np.ndarray:
         with torch.no_grad():
@@ -217,7 +217,7 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
 
     def lr_at() -> float:
         f = progress_fraction()
-        warm = min(1.0, (state["step"] + 1) / max(1, cfg.warmup_steps))
+        warm = min(1.0, (state["step"] + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
         return cfg.lr * warm * (cfg.lr_final_factor ** f)
 
     stopped = "budget"
@@ -256,7 +256,8 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
         state["rng"] = gen.get_state()
         losses.append(lv)
         # held-out curve and early stop
-        if eval_cams and (state["train_time"] - last_eval >= cfg.eval_every_seconds):
+        if eval_cams and (state["train_time"] - last_eval >= cfg.eval_every_seconds) and state["step"] >= 50 \
+                and model.grid.occupied_fraction() < 0.5:
             last_eval = state["train_time"]
             p = _heldout_psnr(model, eval_cams, scene.background)
             state["curve"].append({"t": round(state["train_time"], 2), "step": state["step"], "psnr": round(p, 3)})

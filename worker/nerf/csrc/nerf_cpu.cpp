@@ -13,16 +13,19 @@ namespace {
 
 constexpr uint64_t P1 = 1ull, P2 = 2654435761ull, P3 = 805459861ull;
 
-inline int64_t corner_index(int64_t x, int64_t y, int64_t z, int64_t res1, int64_t size, bool hashed) {
+inline int64_t corner_index(int64_t x, int64_t y, int64_t z, int64_t res1, int64_t size, bool hashed,
+                            uint64_t mask) {
   if (!hashed) return x + y * res1 + z * res1 * res1;
   const uint64_t h = (uint64_t)x * P1 + (uint64_t)y * P2 + (uint64_t)z * P3;
-  return (int64_t)(h % (uint64_t)size);
+  // same as h % size for a power-of-two size (the hashed levels), without a 64-bit division
+  return (int64_t)(mask ? (h & mask) : (h % (uint64_t)size));
 }
 
 struct Level {
   float res;
   int64_t ires, res1, offset, size;
   bool hashed;
+  uint64_t mask;
 };
 
 std::vector<Level> levels_of(const torch::Tensor& offsets, const torch::Tensor& res) {
@@ -37,6 +40,7 @@ std::vector<Level> levels_of(const torch::Tensor& offsets, const torch::Tensor& 
     v.offset = off[l];
     v.size = off[l + 1] - off[l];
     v.hashed = v.res1 * v.res1 * v.res1 > v.size;
+    v.mask = (v.size & (v.size - 1)) == 0 ? (uint64_t)(v.size - 1) : 0;
     L.push_back(v);
   }
   return L;
@@ -61,7 +65,7 @@ inline void corners(const float* p, const Level& lv, int64_t idx[8], float w[8])
     const float wy = dy ? fr[1] : 1.0f - fr[1];
     const float wz = dz ? fr[2] : 1.0f - fr[2];
     w[c] = wx * wy * wz;
-    idx[c] = lv.offset + corner_index(i0[0] + dx, i0[1] + dy, i0[2] + dz, lv.res1, lv.size, lv.hashed);
+    idx[c] = lv.offset + corner_index(i0[0] + dx, i0[1] + dy, i0[2] + dz, lv.res1, lv.size, lv.hashed, lv.mask);
   }
 }
 
@@ -294,6 +298,220 @@ void composite_infer(torch::Tensor sigma, torch::Tensor rgb, torch::Tensor dts, 
   }
 }
 
+
+// ------------------------------------------------------------------------------------------ fused MLPs
+// The field's two tiny MLPs (no biases, ReLU hidden layers) evaluated block by block so activations stay
+// in L1/L2 instead of streaming through memory between torch ops:
+//   a1 = relu(enc W1^T); h = a1 W2^T; sigma = exp(clamp(h0, -15, 15))
+//   b1 = relu([h, sh] C1^T); b2 = relu(b1 C2^T); rgb = sigmoid(b2 C3^T)
+// Backward recomputes the block's forward, then accumulates weight grads per thread.
+namespace {
+
+constexpr int BLK = 64;
+
+// y[b][j] = sum_k x[b][k] * Wt[k][j]   (Wt is [K][J])
+inline void mm(const float* __restrict x, int B, int K, const float* __restrict Wt, int J, float* __restrict y,
+               bool relu) {
+  for (int b = 0; b < B; ++b) {
+    float* __restrict yr = y + (int64_t)b * J;
+    for (int j = 0; j < J; ++j) yr[j] = 0.f;
+    const float* xr = x + (int64_t)b * K;
+    for (int k = 0; k < K; ++k) {
+      const float xv = xr[k];
+      if (xv == 0.f) continue;
+      const float* __restrict w = Wt + (int64_t)k * J;
+      for (int j = 0; j < J; ++j) yr[j] += xv * w[j];
+    }
+    if (relu)
+      for (int j = 0; j < J; ++j) yr[j] = yr[j] > 0.f ? yr[j] : 0.f;
+  }
+}
+
+// dW[j][k] += sum_b dy[b][j] * x[b][k]
+inline void mm_w(const float* __restrict dy, const float* __restrict x, int B, int J, int K, float* __restrict dW) {
+  for (int b = 0; b < B; ++b) {
+    const float* xr = x + (int64_t)b * K;
+    for (int j = 0; j < J; ++j) {
+      const float g = dy[(int64_t)b * J + j];
+      if (g == 0.f) continue;
+      float* __restrict d = dW + (int64_t)j * K;
+      for (int k = 0; k < K; ++k) d[k] += g * xr[k];
+    }
+  }
+}
+
+struct Net {
+  int E, H, G, D;  // encoding width, hidden width, geo features, direction features
+  const float *W1t, *W2t, *C1t, *C2t, *C3t;  // transposed [in][out] for the forward
+  const float *W1, *W2, *C1, *C2, *C3;       // torch layout [out][in] for the backward
+};
+
+struct Act {
+  std::vector<float> a1, h, x2, b1, b2, o;
+  Act(const Net& n) : a1(BLK * n.H), h(BLK * n.G), x2(BLK * (n.G + n.D)), b1(BLK * n.H), b2(BLK * n.H), o(BLK * 3) {}
+};
+
+inline void forward_block(const Net& n, const float* enc, const float* sh, int B, Act& A, float* sigma,
+                          float* rgb) {
+  mm(enc, B, n.E, n.W1t, n.H, A.a1.data(), true);
+  mm(A.a1.data(), B, n.H, n.W2t, n.G, A.h.data(), false);
+  const int X = n.G + n.D;
+  for (int b = 0; b < B; ++b) {
+    const float h0 = A.h[b * n.G];
+    sigma[b] = std::exp(std::min(std::max(h0, -15.f), 15.f));
+    for (int g = 0; g < n.G; ++g) A.x2[b * X + g] = A.h[b * n.G + g];
+    for (int d = 0; d < n.D; ++d) A.x2[b * X + n.G + d] = sh[(int64_t)b * n.D + d];
+  }
+  mm(A.x2.data(), B, X, n.C1t, n.H, A.b1.data(), true);
+  mm(A.b1.data(), B, n.H, n.C2t, n.H, A.b2.data(), true);
+  mm(A.b2.data(), B, n.H, n.C3t, 3, A.o.data(), false);
+  for (int i = 0; i < B * 3; ++i) rgb[i] = 1.f / (1.f + std::exp(-A.o[i]));
+}
+
+Net make_net(const std::vector<torch::Tensor>& w, const std::vector<torch::Tensor>& wt, int64_t D) {
+  Net n;
+  n.H = (int)w[0].size(0);
+  n.E = (int)w[0].size(1);
+  n.G = (int)w[1].size(0);
+  n.D = (int)D;
+  n.W1 = w[0].data_ptr<float>(); n.W2 = w[1].data_ptr<float>(); n.C1 = w[2].data_ptr<float>();
+  n.C2 = w[3].data_ptr<float>(); n.C3 = w[4].data_ptr<float>();
+  n.W1t = wt[0].data_ptr<float>(); n.W2t = wt[1].data_ptr<float>(); n.C1t = wt[2].data_ptr<float>();
+  n.C2t = wt[3].data_ptr<float>(); n.C3t = wt[4].data_ptr<float>();
+  return n;
+}
+
+std::vector<torch::Tensor> contig(const std::vector<torch::Tensor>& v) {
+  std::vector<torch::Tensor> o;
+  for (auto& t : v) o.push_back(t.contiguous());
+  return o;
+}
+std::vector<torch::Tensor> transposed(const std::vector<torch::Tensor>& v) {
+  std::vector<torch::Tensor> o;
+  for (auto& t : v) o.push_back(t.t().contiguous());
+  return o;
+}
+
+}  // namespace
+
+// weights: [W1 (H,E), W2 (G,H), C1 (H,G+D), C2 (H,H), C3 (3,H)] -> sigma [N], rgb [N,3]
+std::vector<torch::Tensor> mlp_fwd(torch::Tensor enc, torch::Tensor sh, std::vector<torch::Tensor> weights) {
+  enc = enc.contiguous();
+  sh = sh.contiguous();
+  auto w = contig(weights);
+  auto wt = transposed(weights);
+  const Net n = make_net(w, wt, sh.size(1));
+  const int64_t N = enc.size(0);
+  auto sigma = torch::empty({N}, enc.options());
+  auto rgb = torch::empty({N, 3}, enc.options());
+  const float *pe = enc.data_ptr<float>(), *ps = sh.data_ptr<float>();
+  float *osg = sigma.data_ptr<float>(), *orgb = rgb.data_ptr<float>();
+  const int64_t nb = (N + BLK - 1) / BLK;
+#pragma omp parallel
+  {
+    Act A(n);
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < nb; ++blk) {
+      const int64_t s0 = blk * BLK;
+      const int B = (int)std::min<int64_t>(BLK, N - s0);
+      forward_block(n, pe + s0 * n.E, ps + s0 * n.D, B, A, osg + s0, orgb + s0 * 3);
+    }
+  }
+  return {sigma, rgb};
+}
+
+// density only (occupancy updates, meshing): W1, W2 -> sigma [N]
+torch::Tensor mlp_density(torch::Tensor enc, torch::Tensor W1, torch::Tensor W2) {
+  enc = enc.contiguous();
+  auto W1t = W1.t().contiguous(), W2t = W2.t().contiguous();
+  const int H = (int)W1.size(0), E = (int)W1.size(1), G = (int)W2.size(0);
+  const int64_t N = enc.size(0);
+  auto sigma = torch::empty({N}, enc.options());
+  const float* pe = enc.data_ptr<float>();
+  float* os = sigma.data_ptr<float>();
+  const float *w1 = W1t.data_ptr<float>(), *w2 = W2t.data_ptr<float>();
+  const int64_t nb = (N + BLK - 1) / BLK;
+#pragma omp parallel
+  {
+    std::vector<float> a1(BLK * H), h(BLK * G);
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < nb; ++blk) {
+      const int64_t s0 = blk * BLK;
+      const int B = (int)std::min<int64_t>(BLK, N - s0);
+      mm(pe + s0 * E, B, E, w1, H, a1.data(), true);
+      mm(a1.data(), B, H, w2, G, h.data(), false);
+      for (int b = 0; b < B; ++b) os[s0 + b] = std::exp(std::min(std::max(h[b * G], -15.f), 15.f));
+    }
+  }
+  return sigma;
+}
+
+// -> [d_enc [N,E], dW1, dW2, dC1, dC2, dC3]
+std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vector<torch::Tensor> weights,
+                                   torch::Tensor g_sigma, torch::Tensor g_rgb) {
+  enc = enc.contiguous();
+  sh = sh.contiguous();
+  g_sigma = g_sigma.contiguous();
+  g_rgb = g_rgb.contiguous();
+  auto w = contig(weights);
+  auto wt = transposed(weights);
+  const Net n = make_net(w, wt, sh.size(1));
+  const int64_t N = enc.size(0);
+  const int X = n.G + n.D;
+  auto d_enc = torch::empty({N, n.E}, enc.options());
+  std::vector<torch::Tensor> gw;
+  for (auto& t : w) gw.push_back(torch::zeros_like(t));
+  const float *pe = enc.data_ptr<float>(), *ps = sh.data_ptr<float>();
+  const float *gs = g_sigma.data_ptr<float>(), *gr = g_rgb.data_ptr<float>();
+  float* de = d_enc.data_ptr<float>();
+  const int64_t nb = (N + BLK - 1) / BLK;
+  const int64_t sizes[5] = {n.H * n.E, n.G * n.H, n.H * X, n.H * n.H, 3 * n.H};
+  const int nt = omp_get_max_threads();
+  std::vector<std::vector<std::vector<float>>> per(nt);
+#pragma omp parallel num_threads(nt)
+  {
+    Act A(n);
+    std::vector<float> sig(BLK), rgb(BLK * 3), dout(BLK * 3), db2(BLK * n.H), db1(BLK * n.H), dx2(BLK * X),
+        dh(BLK * n.G), da1(BLK * n.H);
+    std::vector<std::vector<float>>& lg = per[omp_get_thread_num()];
+    lg.resize(5);
+    for (int i = 0; i < 5; ++i) lg[i].assign(sizes[i], 0.f);
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < nb; ++blk) {
+      const int64_t s0 = blk * BLK;
+      const int B = (int)std::min<int64_t>(BLK, N - s0);
+      forward_block(n, pe + s0 * n.E, ps + s0 * n.D, B, A, sig.data(), rgb.data());
+      for (int i = 0; i < B * 3; ++i) dout[i] = gr[s0 * 3 + i] * rgb[i] * (1.f - rgb[i]);
+      mm_w(dout.data(), A.b2.data(), B, 3, n.H, lg[4].data());
+      mm(dout.data(), B, 3, n.C3, n.H, db2.data(), false);
+      for (int i = 0; i < B * n.H; ++i) db2[i] = A.b2[i] > 0.f ? db2[i] : 0.f;
+      mm_w(db2.data(), A.b1.data(), B, n.H, n.H, lg[3].data());
+      mm(db2.data(), B, n.H, n.C2, n.H, db1.data(), false);
+      for (int i = 0; i < B * n.H; ++i) db1[i] = A.b1[i] > 0.f ? db1[i] : 0.f;
+      mm_w(db1.data(), A.x2.data(), B, n.H, X, lg[2].data());
+      mm(db1.data(), B, n.H, n.C1, X, dx2.data(), false);
+      for (int b = 0; b < B; ++b) {
+        for (int g = 0; g < n.G; ++g) dh[b * n.G + g] = dx2[b * X + g];
+        const float h0 = A.h[b * n.G];
+        if (h0 > -15.f && h0 < 15.f) dh[b * n.G] += gs[s0 + b] * sig[b];
+      }
+      mm_w(dh.data(), A.a1.data(), B, n.G, n.H, lg[1].data());
+      mm(dh.data(), B, n.G, n.W2, n.H, da1.data(), false);
+      for (int i = 0; i < B * n.H; ++i) da1[i] = A.a1[i] > 0.f ? da1[i] : 0.f;
+      mm_w(da1.data(), pe + s0 * n.E, B, n.H, n.E, lg[0].data());
+      mm(da1.data(), B, n.H, n.W1, n.E, de + s0 * n.E, false);
+    }
+  }
+  for (int t = 0; t < nt; ++t) {  // fixed order: deterministic
+    if (per[t].empty()) continue;
+    for (int i = 0; i < 5; ++i) {
+      float* g = gw[i].data_ptr<float>();
+      for (int64_t k = 0; k < sizes[i]; ++k) g[k] += per[t][i][k];
+    }
+  }
+  return {d_enc, gw[0], gw[1], gw[2], gw[3], gw[4]};
+}
+
 void set_threads(int64_t n) { omp_set_num_threads((int)n); }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -303,5 +521,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("composite_fwd", &composite_fwd);
   m.def("composite_bwd", &composite_bwd);
   m.def("composite_infer", &composite_infer);
+  m.def("mlp_fwd", &mlp_fwd);
+  m.def("mlp_bwd", &mlp_bwd);
+  m.def("mlp_density", &mlp_density);
   m.def("set_threads", &set_threads);
 }

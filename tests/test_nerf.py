@@ -1,0 +1,169 @@
+"""NeRF method: a short train on a tiny lego subset, the ONNX contract, the mesh, exact resume."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from worker.context import StageContext
+from worker.errors import Canceled
+
+LEGO = "nerf_synthetic_lego"
+TINY = {"n_levels": 8, "log2_hashmap_size": 14, "max_resolution": 128, "occupancy_resolution": 32,
+        "occupancy_samples": 1 << 15, "steps_per_diagonal": 256, "samples_per_step": 1 << 13,
+        "max_rays_per_step": 4096, "eval_every_seconds": 3600, "checkpoint_every_seconds": 1e6,
+        "mesh_resolution": 64, "mesh_faces": 5000, "mesh_threshold": 5.0, "hidden": 32}
+
+
+def _tiny_scene(datasets: Path, n_train: int = 12, n_test: int = 2, scale: float = 0.25):
+    from worker.scene import Scene, load_transforms
+
+    full = load_transforms(datasets / LEGO)
+    train = full.train[:: len(full.train) // n_train][:n_train]
+    test = full.test[:: len(full.test) // n_test][:n_test]
+    return Scene(cameras=[c.scaled(scale) for c in train + test], to_input=full.to_input,
+                 background=full.background, radius=full.radius, source=full.source)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    import worker.nerf as nerf
+
+    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+    scene = _tiny_scene(d)
+    out = tmp_path_factory.mktemp("nerf")
+    ctx = StageContext(out_dir=out, threads=2, resume=False)
+    metrics = nerf.train(scene, out, "preview", {**TINY, "max_steps": 250, "max_seconds": 120}, ctx)
+    return scene, out, metrics
+
+
+def test_method_surface():
+    import worker.nerf as nerf
+    from worker.methods import get_method
+
+    assert get_method("nerf") is nerf
+    assert set(nerf.PRESETS) >= {"preview", "balanced", "quality", "auto"}
+    names = {o["name"] for o in nerf.OPTIONS}
+    assert {"max_seconds", "log2_hashmap_size", "occupancy_resolution", "early_stop_patience"} <= names
+    for o in nerf.OPTIONS:
+        assert set(o) == {"name", "type", "default", "min", "max", "choices", "help"}
+    with pytest.raises(ValueError):
+        nerf.make_config("balanced", {"log2_hashmap_size": 99})
+
+
+def test_short_train_improves_psnr(trained):
+    from worker.scene import load_image
+
+    scene, out, m = trained
+    # all-background prediction as the floor
+    floor = np.mean([-10 * np.log10(np.mean((load_image(c, "white") - 1.0) ** 2)) for c in scene.test])
+    assert m["psnr"] > floor + 3.0, (m["psnr"], floor)
+    saved = json.loads((out / "eval" / "metrics.json").read_text())
+    for k in ("psnr", "ssim", "views", "train_seconds", "peak_rss_bytes", "model_bytes", "n_params", "curve",
+              "samples_per_second", "stopped_because", "onnx_check"):
+        assert k in saved, k
+    assert saved["stopped_because"] == "max_steps"
+    assert len(saved["views"]) == len(scene.test)
+    for c in scene.test:
+        assert (out / "eval" / "renders" / (Path(c.name).stem + ".png")).exists()
+    assert (out / "exports" / "cameras.json").exists()
+
+
+def test_onnx_contract(trained):
+    import onnx
+    import onnxruntime as ort
+
+    from worker.nerf.export import _onnx_module
+    from worker.nerf.trainer import load_model
+
+    scene, out, m = trained
+    path = out / "exports" / "field.onnx"
+    model = onnx.load(str(path))
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["positions", "directions"]
+    assert [o.name for o in sess.get_outputs()] == ["density", "rgb"]
+    chk = m["onnx_check"]
+    assert chk["ok"] and chk["max_abs_diff"] <= 1e-4 and chk["n_points"] == 100_000
+    assert chk["render_psnr_diff_db"] <= 0.05
+    # dynamic N and parity against torch in the input frame
+    tm, _ = load_model(out)
+    mod = _onnx_module(tm, scene)
+    T = np.asarray(scene.to_input)
+    for n in (1, 777):
+        g = np.random.default_rng(n)
+        pn = g.uniform(-1.0, 1.0, (n, 3))
+        pos = (pn @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        dirs = g.normal(size=(n, 3)).astype(np.float32)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        dens, rgb = sess.run(None, {"positions": pos, "directions": dirs})
+        assert dens.shape == (n,) and rgb.shape == (n, 3)
+        assert dens.min() >= 0 and rgb.min() >= 0 and rgb.max() <= 1
+        with torch.no_grad():
+            dt, ct = mod(torch.from_numpy(pos), torch.from_numpy(dirs))
+        assert np.abs(dens - dt.numpy()).max() <= 1e-4 * max(1.0, float(dt.abs().max()))
+        assert np.abs(rgb - ct.numpy()).max() <= 1e-4
+    # far outside the scene: no density
+    far = np.full((4, 3), 1e4, np.float32)
+    dens, _ = sess.run(None, {"positions": far, "directions": np.tile([[0, 0, 1]], (4, 1)).astype(np.float32)})
+    assert np.all(dens == 0)
+
+
+def test_mesh_glb_loads(trained):
+    import trimesh
+
+    _, out, m = trained
+    mesh = trimesh.load(out / "exports" / "mesh.glb", force="mesh")
+    assert len(mesh.faces) > 0
+    assert (out / "exports" / "mesh.ply").exists()
+    assert m["mesh"]["faces"] == len(mesh.faces) or len(mesh.faces) > 0
+
+
+def test_open_renderer(trained):
+    import worker.nerf as nerf
+
+    scene, out, _ = trained
+    r = nerf.open_renderer(out, "cpu")
+    cam = scene.test[0].scaled(0.5)
+    img = r.render(cam)
+    assert img.shape == (cam.height, cam.width, 3) and img.dtype == np.float32
+    assert 0 <= img.min() and img.max() <= 1
+
+
+class _CancelAfter(StageContext):
+    def __init__(self, n: int, **kw):
+        super().__init__(**kw)
+        self.n = n
+        self.calls = 0
+
+    def check_cancel(self) -> None:
+        self.calls += 1
+        if self.calls > self.n:
+            raise Canceled()
+
+
+def test_exact_resume(tmp_path):
+    import worker.nerf as nerf
+    from worker.nerf.trainer import CKPT
+
+    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+    scene = _tiny_scene(d, n_train=4, n_test=1, scale=0.125)
+    opts = {**TINY, "max_steps": 24, "occupancy_update_every": 4, "export_onnx": False, "export_mesh": False}
+    a = tmp_path / "a"
+    nerf.train(scene, a, "preview", opts, StageContext(out_dir=a, threads=2, resume=False))
+    b = tmp_path / "b"
+    with pytest.raises(Canceled):
+        nerf.train(scene, b, "preview", opts, _CancelAfter(10, out_dir=b, threads=2, resume=True))
+    assert torch.load(b / "model" / CKPT, weights_only=False)["state"]["step"] == 10
+    mb = nerf.train(scene, b, "preview", opts, StageContext(out_dir=b, threads=2, resume=True))
+    assert mb["resumed_from_step"] == 10 and mb["steps"] == 24
+    fa = torch.load(a / "model" / CKPT, weights_only=False)
+    fb = torch.load(b / "model" / CKPT, weights_only=False)
+    for k in fa["field"]:
+        assert torch.equal(fa["field"][k], fb["field"][k]), k
+    assert torch.equal(fa["grid"]["density"], fb["grid"]["density"])

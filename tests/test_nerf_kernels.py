@@ -1,0 +1,108 @@
+"""Native NeRF kernels against their pure-torch references: values and gradients."""
+
+import pytest
+import torch
+
+from worker.nerf import kernels
+from worker.nerf.field import level_layout
+
+ext = kernels.native()
+pytestmark = pytest.mark.skipif(ext is None, reason=f"native kernels unavailable: {kernels._FAILED}")
+
+
+def test_hash_encode_forward_and_backward_match_torch():
+    torch.manual_seed(0)
+    res, offs = level_layout(6, 12, 8, 300)  # dense and hashed levels
+    assert any((r + 1) ** 3 > offs[i + 1] - offs[i] for i, r in enumerate(res))
+    assert any((r + 1) ** 3 <= offs[i + 1] - offs[i] for i, r in enumerate(res))
+    table = (torch.randn(offs[-1], 2) * 0.1).requires_grad_()
+    x = torch.rand(4000, 3)
+    x[:10] = torch.tensor([0.0, 1.0, 0.5])  # cube faces
+    a = kernels.hash_encode_torch(x, table, offs, res)
+    b = kernels.hash_encode_native(x, table, torch.tensor(offs), torch.tensor(res))
+    assert torch.allclose(a, b, atol=1e-6)
+    g = torch.randn_like(a)
+    (ga,) = torch.autograd.grad(a, table, g)
+    (gb,) = torch.autograd.grad(b, table, g)
+    assert torch.allclose(ga, gb, atol=1e-5)
+
+
+def _rays(n=200, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=g)
+    o = o / o.norm(dim=1, keepdim=True) * 3
+    d = -o + torch.randn(n, 3, generator=g) * 0.5
+    return o.contiguous(), (d / d.norm(dim=1, keepdim=True)).contiguous()
+
+
+@pytest.mark.parametrize("cap", [10_000, 7])
+def test_march_matches_dense_reference(cap):
+    o, d = _rays()
+    occ = torch.rand(16, 16, 16, generator=torch.Generator().manual_seed(1)) > 0.7
+    tmin, tmax = torch.full((200,), 1.0), torch.full((200,), 5.0)
+    c1, t1, r1, n1 = kernels.march_torch(o, d, tmin, tmax, occ, 1.5, 0.01, cap)
+    c2, t2, r2, n2 = ext.march(o, d, tmin, tmax, occ, 1.5, 0.01, cap)
+    assert torch.equal(c1, c2) and c1.sum() > 0
+    assert torch.equal(r1, r2)
+    assert torch.allclose(t1, t2, atol=1e-5)
+    if cap < 100:
+        capped = c2 == cap
+        assert torch.allclose(n1[capped], n2[capped], atol=1e-5)
+
+
+def test_composite_forward_backward_match_torch():
+    torch.manual_seed(0)
+    counts = torch.randint(0, 40, (300,))
+    S = int(counts.sum())
+    sigma = (torch.rand(S) * 30).requires_grad_()
+    rgb = torch.rand(S, 3).requires_grad_()
+    dts = torch.rand(S) * 0.02
+    ca, oa = kernels.composite_torch(sigma, rgb, dts, counts)
+    cb, ob = kernels._CompositeFn.apply(sigma, rgb, dts, counts, 0.0)
+    assert torch.allclose(ca, cb, atol=1e-5) and torch.allclose(oa, ob, atol=1e-5)
+    gc, go = torch.randn_like(ca), torch.randn_like(oa)
+    g1 = torch.autograd.grad((ca * gc).sum() + (oa * go).sum(), [sigma, rgb])
+    g2 = torch.autograd.grad((cb * gc).sum() + (ob * go).sum(), [sigma, rgb])
+    assert torch.allclose(g1[0], g2[0], atol=1e-5)
+    assert torch.allclose(g1[1], g2[1], atol=1e-5)
+
+
+def test_composite_infer_carries_state_like_one_pass():
+    torch.manual_seed(1)
+    counts = torch.randint(1, 30, (100,))
+    S = int(counts.sum())
+    sigma, rgb, dts = torch.rand(S) * 20, torch.rand(S, 3), torch.full((S,), 0.01)
+    ref_c, ref_o = kernels.composite_torch(sigma, rgb, dts, counts)
+    # split every ray's samples in two rounds
+    first = counts // 2
+    second = counts - first
+    starts = torch.cumsum(counts, 0) - counts
+    idx1 = torch.cat([torch.arange(s, s + f) for s, f in zip(starts.tolist(), first.tolist(), strict=True)])
+    idx2 = torch.cat([torch.arange(s + f, s + c) for s, f, c in zip(starts.tolist(), first.tolist(), counts.tolist(),
+                                                                   strict=True)])
+    T, color = torch.ones(100), torch.zeros(100, 3)
+    ext.composite_infer(sigma[idx1].contiguous(), rgb[idx1].contiguous(), dts[idx1].contiguous(), first, T, color, 0.0)
+    ext.composite_infer(sigma[idx2].contiguous(), rgb[idx2].contiguous(), dts[idx2].contiguous(), second, T, color,
+                        0.0)
+    assert torch.allclose(color, ref_c, atol=1e-5)
+    assert torch.allclose(1 - T, ref_o, atol=1e-5)
+
+
+@pytest.mark.parametrize("E,H,G", [(32, 64, 16), (16, 32, 8)])
+def test_fused_mlp_matches_torch(E, H, G):
+    torch.manual_seed(0)
+    N = 1000  # not a multiple of the block size
+    enc = (torch.randn(N, E) * 0.5).requires_grad_()
+    sh = torch.randn(N, 16)
+    ws = [(torch.randn(o, i) / i**0.5).requires_grad_() for o, i in ((H, E), (G, H), (H, G + 16), (H, H), (3, H))]
+    sa, ra = kernels.mlp_torch(enc, sh, ws)
+    sb, rb = kernels.mlp_native(enc, sh, ws)
+    assert torch.allclose(sa, sb, rtol=1e-4, atol=1e-5) and torch.allclose(ra, rb, atol=1e-5)
+    gs, gr = torch.randn_like(sa), torch.randn_like(ra)
+    ga = torch.autograd.grad((sa * gs).sum() + (ra * gr).sum(), [enc, *ws])
+    gb = torch.autograd.grad((sb * gs).sum() + (rb * gr).sum(), [enc, *ws])
+    for a, b in zip(ga, gb, strict=True):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-4), (a - b).abs().max()
+    with torch.no_grad():
+        d = kernels.mlp_density_native(enc, ws[0], ws[1])
+    assert torch.allclose(d, sa, rtol=1e-4, atol=1e-5)
