@@ -416,3 +416,20 @@ def test_preflight_textureless_and_mixed_cameras(tmp_path):
     w = {x.code: x for x in res.warnings}
     assert "MIXED_CAMERAS" in w and len(w["MIXED_CAMERAS"].details["resolutions"]) == 2
     assert "LOW_FEATURES" in w and all(n.startswith("dino") for n in w["LOW_FEATURES"].details["images"])
+
+
+def test_dataset_with_image_and_mask_folders(tmp_path):
+    """The IDR/NeuS layout (DTU): images from image/, masks paired from mask/ (000000.png <-> 000.png)."""
+    up = tmp_path / "dtu"
+    (up / "image").mkdir(parents=True)
+    (up / "mask").mkdir()
+    for k in range(8):
+        (up / "image" / f"{k:06d}.png").symlink_to(D / "dtu_scan65" / "image" / f"{k:06d}.png")
+        (up / "mask" / f"{k:03d}.png").symlink_to(D / "dtu_scan65" / "mask" / f"{k:03d}.png")
+    res = ingest(up, tmp_path / "work", IngestConfig(max_size=400), ctx_for(tmp_path))
+    assert len(res.images) == 8 and [im.name for im in res.images][:2] == ["000000.png", "000001.png"]
+    import cv2
+
+    for im in res.images:
+        m = cv2.imread(str(im.mask_path), cv2.IMREAD_GRAYSCALE)
+        assert m.shape == (im.height, im.width) and 0.05 < (m > 0).mean() < 0.8

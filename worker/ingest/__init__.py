@@ -198,6 +198,20 @@ def list_files(root: Path, limit: int) -> list[Path]:
 def _ingest_dir(root: Path, work_dir: Path, config: IngestConfig, ctx: StageContext, kind: str,
                 pre_rejected: list[dict[str, Any]] | None = None) -> IngestResult:
     rejected = list(pre_rejected or [])
+    # dataset layout <root>/image(s)/ + <root>/mask(s)/ (IDR/NeuS, DTU): images from the one, masks from the other
+    mask_for: dict[Path, Path] = {}
+    img_sub = next((root / d for d in ("images", "image") if (root / d).is_dir()), None)
+    mask_sub = next((root / d for d in ("masks", "mask") if (root / d).is_dir()), None)
+    if img_sub is not None and mask_sub is not None:
+        ims = list_files(img_sub, config.max_files)
+        mks = [m for m in list_files(mask_sub, config.max_files) if imageio.sniff_file(m) is not None]
+        by_stem = {m.stem: m for m in mks}
+        if all(p.stem in by_stem for p in ims):
+            mask_for = {p: by_stem[p.stem] for p in ims}
+        elif len(ims) == len(mks):
+            mask_for = dict(zip(sorted(ims), sorted(mks), strict=True))
+        if mask_for:
+            root = img_sub
     files = list_files(root, config.max_files)
     if len(files) > config.max_files:
         raise PipelineError("UPLOAD_TOO_LARGE", f"More than {config.max_files} files in the input.",
@@ -224,7 +238,7 @@ def _ingest_dir(root: Path, work_dir: Path, config: IngestConfig, ctx: StageCont
             rejected.append({"name": rel, "code": probe.code, "reason": probe.reason})
             continue
         try:
-            img = make_working_copy(p, rel, img_dir, work_dir / "masks", config, used)
+            img = make_working_copy(p, rel, img_dir, work_dir / "masks", config, used, mask_file=mask_for.get(p))
         except Exception as e:  # noqa: BLE001
             rejected.append({"name": rel, "code": "UPLOAD_INVALID", "reason": f"cannot decode: {_short(e)}"})
             continue
@@ -247,8 +261,9 @@ def unique_name(rel: str, used: set[str]) -> str:
 
 def make_working_copy(src: Path, rel: str, img_dir: Path, mask_dir: Path, config: IngestConfig,
                       used: set[str], pixels: np.ndarray | None = None, exif: dict | None = None,
-                      sha: str | None = None) -> IngestedImage:
-    """Decode `src` (or take `pixels`, RGB[A]), downscale to config.max_size, write PNG (+ mask)."""
+                      sha: str | None = None, mask_file: Path | None = None) -> IngestedImage:
+    """Decode `src` (or take `pixels`, RGB[A]), downscale to config.max_size, write PNG (+ mask from the
+    alpha channel, or from `mask_file`: white = object)."""
     import cv2
 
     if pixels is None:
@@ -276,6 +291,13 @@ def make_working_copy(src: Path, rel: str, img_dir: Path, mask_dir: Path, config
         mask_dir.mkdir(parents=True, exist_ok=True)
         mask_path = mask_dir / f"{stem}.png.png"  # COLMAP's convention: <image name>.png
         cv2.imwrite(str(mask_path), np.where(alpha > 127, 255, 0).astype(np.uint8))
+    if mask_file is not None and mask_path is None:
+        m = cv2.imread(str(mask_file), cv2.IMREAD_GRAYSCALE)
+        if m is not None:
+            m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA) if m.shape[:2] != (h, w) else m
+            mask_dir.mkdir(parents=True, exist_ok=True)
+            mask_path = mask_dir / f"{stem}.png.png"
+            cv2.imwrite(str(mask_path), np.where(m > 127, 255, 0).astype(np.uint8))
     cv2.imwrite(str(out), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     focal = imageio.focal_prior_px(exif, w, h)
     device = " ".join(x for x in (exif.get("make"), exif.get("model")) if x) or "unknown"

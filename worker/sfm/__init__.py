@@ -50,6 +50,8 @@ class SfmConfig:
     seed: int = 0
     threads: int = 0  # 0: the context's threads (or the free cores)
     undistort: bool = True
+    use_masks: bool = False  # restrict features to the masks (default off: background texture helps SfM;
+    # masks still travel to the Scene, undistorted, for training)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -210,7 +212,7 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
         if priors:
             reader.camera_params = _camera_params(config.camera_model, w, h, float(np.median(priors)))
         masks = [im for im in ims if im.mask_path is not None]
-        if masks:
+        if masks and config.use_masks:
             reader.mask_path = str(masks[0].mask_path.parent)
         names = [str(im.path.relative_to(image_root)) for im in ims]
         with _Canceller(ctx) as token:
