@@ -216,3 +216,19 @@ def test_retrieval_shortlist_for_large_sets(tmp_path):
     assert rep["matcher"] == "retrieval"
     assert rep["matching"]["pairs"] < 16 * 15 // 2 * 0.6
     assert len(scene.cameras) >= 14
+
+
+def test_known_poses_skip_sfm_but_write_the_model(tmp_path):
+    import pycolmap
+
+    ctx = ctx_for(tmp_path)
+    ing = ingest(D / "nerf_synthetic_lego", tmp_path / "ingest", IngestConfig(), ctx)
+    scene = run_sfm(ing, tmp_path / "sfm", PRESETS["balanced"], ctx)
+    assert scene is ing.known_poses and len(scene.test) == 200  # splits kept
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["skipped"] and rep["registered"] == 300
+    rec = pycolmap.Reconstruction(str(tmp_path / "sfm" / "sparse" / "0"))
+    assert rec.num_reg_images() == 300
+    c = scene.cameras[0]
+    C = rec.find_image_with_name(c.name).projection_center()
+    assert np.allclose(C, (scene.to_input @ np.append(c.c2w_np[:3, 3], 1))[:3], atol=1e-4)

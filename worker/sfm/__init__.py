@@ -363,6 +363,8 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
     report: dict[str, Any] = {"total": n, "registered": 0, "seed": config.seed, "options": config.to_dict(),
                               "threads": threads, "pycolmap": pycolmap.__version__, "timings": timings,
                               "input_kind": ingested.kind}
+    if ingested.known_poses is not None:
+        return _known_poses(ingested, out_dir, report, ctx)
     if n < 2:
         raise PipelineError("TOO_FEW_IMAGES", f"{n} image(s) cannot be reconstructed.", details={"images": n})
     roots = {im.path.parent for im in ingested.images}
@@ -462,6 +464,7 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
         ctx.progress(1.0, f"registered {len(reg_names)}/{n}")
         return scene
     except PipelineError as e:
+        cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
         report["error"] = e.to_dict()
         write_json(out_dir / "report.json", report)
         raise
@@ -469,6 +472,24 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
         report["error"] = {"code": "CANCELED", "message": "canceled"}
         write_json(out_dir / "report.json", report)
         raise
+
+
+def _known_poses(ingested, out_dir: Path, report: dict[str, Any], ctx: StageContext) -> Scene:
+    """Known poses (transforms / COLMAP input): SfM is skipped; sparse/0 still holds a COLMAP model of them
+    (in the input's frame) so that every job's output has the same layout."""
+    from worker.sfm.model import scene_to_reconstruction
+
+    scene = ingested.known_poses
+    sparse0 = out_dir / "sparse" / "0"
+    shutil.rmtree(sparse0, ignore_errors=True)
+    sparse0.mkdir(parents=True)
+    scene_to_reconstruction(scene).write_binary(str(sparse0))
+    report.update(skipped=True, reason=f"known poses ({ingested.kind})", registered=len(scene.cameras),
+                  total=len(scene.cameras), ratio=1.0, unregistered=[], components=[len(scene.cameras)],
+                  matcher=None, mapper=None, mean_reproj_error=None, points=int(len(scene.points)))
+    write_json(out_dir / "report.json", report)
+    ctx.progress(1.0, f"known poses: {len(scene.cameras)} cameras, SfM skipped")
+    return scene
 
 
 def _better(a, b) -> bool:

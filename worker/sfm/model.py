@@ -227,3 +227,34 @@ def undistort_reconstruction(rec, sources: dict[str, Path], out_images: Path, th
             if on_done is not None:
                 on_done(done, len(jobs))
     return {cid: m[0] for cid, m in maps.items()}, paths, mpaths
+
+
+def scene_to_reconstruction(scene: Scene, frame: str = "input"):
+    """A COLMAP model (PINHOLE cameras, poses, points without tracks) of a Scene, in the input's frame
+    ("input", through scene.to_input) or the normalised one. For known-pose inputs, so that sparse/0
+    always exists."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    M = np.asarray(scene.to_input, dtype=np.float64) if frame == "input" else np.eye(4)
+    s = float(np.cbrt(abs(np.linalg.det(M[:3, :3])))) or 1.0
+    keys: dict[tuple, int] = {}
+    for iid, c in enumerate(sorted(scene.cameras, key=lambda c: c.name), start=1):
+        key = (c.width, c.height, round(c.fx, 6), round(c.fy, 6), round(c.cx, 6), round(c.cy, 6))
+        if key not in keys:
+            cid = len(keys) + 1
+            cam = pycolmap.Camera.create_from_model_name(cid, "PINHOLE", c.fx, c.width, c.height)
+            cam.params = [c.fx, c.fy, c.cx, c.cy]
+            rec.add_camera_with_trivial_rig(cam)
+            keys[key] = cid
+        c2w = M @ c.c2w_np
+        c2w[:3, :3] /= s
+        w2c = np.linalg.inv(c2w)
+        im = pycolmap.Image(name=c.name, camera_id=keys[key], image_id=iid)
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(w2c[:3, :4]))
+    if len(scene.points):
+        pts = (M[:3, :3] @ scene.points.astype(np.float64).T).T + M[:3, 3]
+        cols = scene.colors if len(scene.colors) == len(pts) else np.full((len(pts), 3), 128, np.uint8)
+        for p, col in zip(pts, cols, strict=True):
+            rec.add_point3D(p, pycolmap.Track(), np.asarray(col, dtype=np.uint8))
+    return rec
