@@ -52,11 +52,20 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
     }
   };
 
+  // Sections are rebuilt only when what they show changed, so keyboard focus survives live updates.
+  const memo = new Map<HTMLElement, string>();
+  const changed = (el: HTMLElement, key: unknown): boolean => {
+    const k = JSON.stringify(key);
+    if (memo.get(el) === k) return false;
+    memo.set(el, k);
+    clear(el);
+    return true;
+  };
+
   const render = (j: Job) => {
     job = j;
     title.textContent = `${j.method} · ${j.preset}`;
-    clear(head);
-    head.append(
+    if (changed(head, [j.state, j.stage, j.progress, j.eta_seconds, j.cancel_requested, j.attempts, j.worker_id, j.started_at, j.finished_at])) head.append(
       h("div", { class: "row", style: "align-items:center" }, stateBadge(j.state), h("span", { "data-testid": "stage" }, j.stage ?? ""), j.cancel_requested && !TERMINAL.has(j.state) ? h("span", { class: "warn" }, "cancel requested") : null),
       h("div", { style: "margin:8px 0" }, progressCell(j)),
       h("dl", { class: "kv" },
@@ -68,39 +77,42 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
         h("dt", {}, "Started"), h("dd", {}, formatTime(j.started_at)),
         h("dt", {}, "Finished"), h("dd", {}, formatTime(j.finished_at))),
     );
-    clear(errorSlot);
-    const eb = errorBox(j);
-    if (eb) errorSlot.append(eb);
-    clear(actions);
-    if (!TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "cancel", onclick: () => void act("cancel"), disabled: !!j.cancel_requested }, "Cancel"));
-    if (j.state === "failed" || j.state === "canceled") actions.append(h("button", { type: "button", class: "primary", "data-testid": "retry", onclick: () => void act("retry") }, "Retry"));
-    if (j.state === "succeeded" || j.state === "running") actions.append(h("a", { class: "button primary", href: `#/view/${j.id}`, "data-testid": "open-viewer" }, "Open viewer"));
-    if (TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "delete", onclick: () => void act("delete") }, "Delete"));
-    actions.append(h("a", { class: "button", href: `#/compare/${j.scene_id}` }, "Compare jobs of this scene"));
+    if (changed(errorSlot, j.error)) {
+      const eb = errorBox(j);
+      if (eb) errorSlot.append(eb);
+    }
+    if (changed(actions, [j.state, j.cancel_requested])) {
+      if (!TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "cancel", onclick: () => void act("cancel"), disabled: !!j.cancel_requested }, "Cancel"));
+      if (j.state === "failed" || j.state === "canceled") actions.append(h("button", { type: "button", class: "primary", "data-testid": "retry", onclick: () => void act("retry") }, "Retry"));
+      if (j.state === "succeeded" || j.state === "running") actions.append(h("a", { class: "button primary", href: `#/view/${j.id}`, "data-testid": "open-viewer" }, "Open viewer"));
+      if (TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "delete", onclick: () => void act("delete") }, "Delete"));
+      actions.append(h("a", { class: "button", href: `#/compare/${j.scene_id}` }, "Compare jobs of this scene"));
+    }
 
     const pts = curveOf(j.metrics as Record<string, unknown>).map((p) => ({ x: p.t, y: p.psnr }));
-    clear(curve);
-    if (pts.length) curve.append(lineChart(pts, { xLabel: "seconds", yLabel: "PSNR (dB)", formatX: (v) => formatDuration(v) }));
-    else curve.append(h("p", { class: "muted" }, j.method === "sfm" ? "Structure-from-Motion jobs do not train a model." : "No held-out evaluations yet."));
+    if (changed(curve, pts)) {
+      if (pts.length) curve.append(lineChart(pts, { xLabel: "seconds", yLabel: "PSNR (dB)", formatX: (v) => formatDuration(v) }));
+      else curve.append(h("p", { class: "muted" }, j.method === "sfm" ? "Structure-from-Motion jobs do not train a model." : "No held-out evaluations yet."));
+    }
 
     const m = (j.metrics ?? {}) as Record<string, unknown>;
-    clear(metrics);
-    const rows: [string, string][] = [];
-    const psnr = psnrOf(j);
-    if (psnr !== null) rows.push(["PSNR", `${psnr.toFixed(2)} dB`]);
-    const ts = pickNumber(m, TRAIN_SECONDS_KEYS);
-    if (ts !== null) rows.push(["Train time", formatDuration(ts)]);
-    const mb = pickNumber(m, MODEL_BYTES_KEYS);
-    if (mb !== null) rows.push(["Model size", formatBytes(mb)]);
-    for (const [k, v] of Object.entries(m)) {
-      if (k === "curve" || typeof v === "object") continue;
-      if (["psnr", ...TRAIN_SECONDS_KEYS, ...MODEL_BYTES_KEYS].includes(k)) continue;
-      rows.push([k, typeof v === "number" ? String(Number(v.toPrecision(6))) : String(v)]);
+    if (changed(metrics, m)) {
+      const rows: [string, string][] = [];
+      const psnr = psnrOf(j);
+      if (psnr !== null) rows.push(["PSNR", `${psnr.toFixed(2)} dB`]);
+      const ts = pickNumber(m, TRAIN_SECONDS_KEYS);
+      if (ts !== null) rows.push(["Train time", formatDuration(ts)]);
+      const mb = pickNumber(m, MODEL_BYTES_KEYS);
+      if (mb !== null) rows.push(["Model size", formatBytes(mb)]);
+      for (const [k, v] of Object.entries(m)) {
+        if (k === "curve" || typeof v === "object") continue;
+        if (["psnr", ...TRAIN_SECONDS_KEYS, ...MODEL_BYTES_KEYS].includes(k)) continue;
+        rows.push([k, typeof v === "number" ? String(Number(v.toPrecision(6))) : String(v)]);
     }
     metrics.append(rows.length ? h("dl", { class: "kv" }, rows.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)])) : h("p", { class: "muted" }, "No metrics yet."));
+    }
 
-    clear(warnings);
-    if (j.warnings?.length)
+    if (changed(warnings, j.warnings ?? []) && j.warnings?.length)
       warnings.append(h("section", { class: "card" }, h("h2", {}, "Warnings"),
         h("ul", {}, j.warnings.map((w) => h("li", { class: "warn" }, h("strong", {}, w.code), ": ", w.message, w.hint ? h("div", { class: "help" }, w.hint) : null)))));
   };

@@ -49,9 +49,13 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
     );
   };
 
+  const seen = new Map<string, string>(); // job id → JSON last rendered (rows are only rebuilt on change, keeping focus)
   const upsert = (job: Job) => {
-    const next = rowFor(job);
+    const key = JSON.stringify(job);
     const prev = rows.get(job.id);
+    if (prev && seen.get(job.id) === key) return;
+    seen.set(job.id, key);
+    const next = rowFor(job);
     if (prev) prev.replaceWith(next);
     else tbody.append(next);
     rows.set(job.id, next);
@@ -65,10 +69,11 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
     if (!alive) return;
     for (const s of sl?.items ?? []) scenes.set(s.id, s);
     const ids = new Set(list.items.map((j) => j.id));
-    for (const [id, tr] of rows) if (!ids.has(id)) { tr.remove(); rows.delete(id); }
-    clear(tbody);
-    rows.clear();
+    for (const [id, tr] of rows) if (!ids.has(id)) { tr.remove(); rows.delete(id); seen.delete(id); }
     for (const j of list.items) upsert(j);
+    // Newest first: reorder only when the order changed (moving rows would drop keyboard focus).
+    const order = list.items.map((j) => rows.get(j.id)!);
+    if (order.some((tr, i) => tbody.children[i] !== tr)) for (const tr of order) tbody.append(tr);
     empty.textContent = list.items.length ? "" : "No jobs yet. Upload photos to start one.";
     if (!list.items.length) empty.append(" ", h("a", { href: "#/upload" }, "Upload"));
     // Live updates for the newest active jobs.
