@@ -433,3 +433,17 @@ def test_dataset_with_image_and_mask_folders(tmp_path):
     for im in res.images:
         m = cv2.imread(str(im.mask_path), cv2.IMREAD_GRAYSCALE)
         assert m.shape == (im.height, im.width) and 0.05 < (m > 0).mean() < 0.8
+
+
+def test_zipped_dataset_with_transforms(tmp_path):
+    meta = json.loads((D / "nerf_synthetic_lego" / "transforms_train.json").read_text())
+    meta["frames"] = meta["frames"][:10]
+    z = tmp_path / "lego.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        zf.writestr("lego/transforms.json", json.dumps(meta))
+        for f in meta["frames"]:
+            rel = f["file_path"].lstrip("./") + ".png"
+            zf.write(D / "nerf_synthetic_lego" / rel, f"lego/{rel}")
+    res = ingest(z, tmp_path / "work", IngestConfig(), ctx_for(tmp_path))
+    assert res.kind == "transforms" and len(res.known_poses.cameras) == 10
+    assert all(Path(c.image_path).is_relative_to(tmp_path / "work") for c in res.known_poses.cameras)

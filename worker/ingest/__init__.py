@@ -148,6 +148,14 @@ def ingest(input_path: Path, work_dir: Path, config: IngestConfig, ctx: StageCon
             from worker.ingest.archive import extract_zip
 
             extracted, rejected = extract_zip(input_path, work_dir / "upload", config)
+            from worker.ingest.poses import detect_known_poses, ingest_known_poses
+
+            inner = [p for p in extracted.iterdir() if not p.name.startswith(".") and p.name != "__MACOSX"]
+            ds_root = inner[0] if len(inner) == 1 and inner[0].is_dir() else extracted
+            if detect_known_poses(ds_root) is not None:  # a zipped dataset with known poses
+                res = ingest_known_poses(ds_root, ds_root, work_dir, config, ctx)
+                res.rejected = rejected + res.rejected
+                return _finish(res, ctx)
             res = _ingest_dir(extracted, work_dir, config, ctx, kind="zip", pre_rejected=rejected)
             return _finish(res, ctx)
         if input_path.suffix.lower() in VIDEO_EXTS or _looks_like_video(head):
