@@ -309,16 +309,53 @@ namespace {
 
 constexpr int BLK = 64;
 
-// y[b][j] = sum_k x[b][k] * Wt[k][j]   (Wt is [K][J])
-inline void mm(const float* __restrict x, int B, int K, const float* __restrict Wt, int J, float* __restrict y,
-               bool relu) {
+// y[b][j] = sum_k x[b][k] * Wt[k][j]   (Wt is [K][J]); J fixed at compile time so the row accumulator
+// lives in registers.
+template <int J>
+inline void mm_t(const float* __restrict x, int B, int K, const float* __restrict Wt, float* __restrict y, bool relu) {
+  int b = 0;
+  for (; b + 1 < B; b += 2) {
+    float a0[J], a1[J];
+    for (int j = 0; j < J; ++j) a0[j] = a1[j] = 0.f;
+    const float* x0 = x + (int64_t)b * K;
+    const float* x1 = x0 + K;
+    for (int k = 0; k < K; ++k) {
+      const float v0 = x0[k], v1 = x1[k];
+      const float* __restrict w = Wt + (int64_t)k * J;
+      for (int j = 0; j < J; ++j) {
+        a0[j] += v0 * w[j];
+        a1[j] += v1 * w[j];
+      }
+    }
+    float* y0 = y + (int64_t)b * J;
+    float* y1 = y0 + J;
+    for (int j = 0; j < J; ++j) {
+      y0[j] = relu ? (a0[j] > 0.f ? a0[j] : 0.f) : a0[j];
+      y1[j] = relu ? (a1[j] > 0.f ? a1[j] : 0.f) : a1[j];
+    }
+  }
+  for (; b < B; ++b) {
+    float a0[J];
+    for (int j = 0; j < J; ++j) a0[j] = 0.f;
+    const float* x0 = x + (int64_t)b * K;
+    for (int k = 0; k < K; ++k) {
+      const float v0 = x0[k];
+      const float* __restrict w = Wt + (int64_t)k * J;
+      for (int j = 0; j < J; ++j) a0[j] += v0 * w[j];
+    }
+    float* y0 = y + (int64_t)b * J;
+    for (int j = 0; j < J; ++j) y0[j] = relu ? (a0[j] > 0.f ? a0[j] : 0.f) : a0[j];
+  }
+}
+
+inline void mm_generic(const float* __restrict x, int B, int K, const float* __restrict Wt, int J,
+                       float* __restrict y, bool relu) {
   for (int b = 0; b < B; ++b) {
     float* __restrict yr = y + (int64_t)b * J;
     for (int j = 0; j < J; ++j) yr[j] = 0.f;
     const float* xr = x + (int64_t)b * K;
     for (int k = 0; k < K; ++k) {
       const float xv = xr[k];
-      if (xv == 0.f) continue;
       const float* __restrict w = Wt + (int64_t)k * J;
       for (int j = 0; j < J; ++j) yr[j] += xv * w[j];
     }
@@ -327,16 +364,55 @@ inline void mm(const float* __restrict x, int B, int K, const float* __restrict 
   }
 }
 
-// dW[j][k] += sum_b dy[b][j] * x[b][k]
-inline void mm_w(const float* __restrict dy, const float* __restrict x, int B, int J, int K, float* __restrict dW) {
+inline void mm(const float* x, int B, int K, const float* Wt, int J, float* y, bool relu) {
+  switch (J) {
+    case 3: return mm_t<3>(x, B, K, Wt, y, relu);
+    case 8: return mm_t<8>(x, B, K, Wt, y, relu);
+    case 16: return mm_t<16>(x, B, K, Wt, y, relu);
+    case 24: return mm_t<24>(x, B, K, Wt, y, relu);
+    case 32: return mm_t<32>(x, B, K, Wt, y, relu);
+    case 48: return mm_t<48>(x, B, K, Wt, y, relu);
+    case 64: return mm_t<64>(x, B, K, Wt, y, relu);
+    default: return mm_generic(x, B, K, Wt, J, y, relu);
+  }
+}
+
+// dW[j][k] += sum_b dy[b][j] * x[b][k]; the k-row accumulator in registers over all b.
+template <int K>
+inline void mm_w_t(const float* __restrict dy, const float* __restrict x, int B, int J, float* __restrict dW) {
+  for (int j = 0; j < J; ++j) {
+    float acc[K];
+    float* __restrict d = dW + (int64_t)j * K;
+    for (int k = 0; k < K; ++k) acc[k] = d[k];
+    for (int b = 0; b < B; ++b) {
+      const float g = dy[(int64_t)b * J + j];
+      const float* __restrict xr = x + (int64_t)b * K;
+      for (int k = 0; k < K; ++k) acc[k] += g * xr[k];
+    }
+    for (int k = 0; k < K; ++k) d[k] = acc[k];
+  }
+}
+
+inline void mm_w_generic(const float* __restrict dy, const float* __restrict x, int B, int J, int K,
+                         float* __restrict dW) {
   for (int b = 0; b < B; ++b) {
     const float* xr = x + (int64_t)b * K;
     for (int j = 0; j < J; ++j) {
       const float g = dy[(int64_t)b * J + j];
-      if (g == 0.f) continue;
       float* __restrict d = dW + (int64_t)j * K;
       for (int k = 0; k < K; ++k) d[k] += g * xr[k];
     }
+  }
+}
+
+inline void mm_w(const float* dy, const float* x, int B, int J, int K, float* dW) {
+  switch (K) {
+    case 16: return mm_w_t<16>(dy, x, B, J, dW);
+    case 24: return mm_w_t<24>(dy, x, B, J, dW);
+    case 32: return mm_w_t<32>(dy, x, B, J, dW);
+    case 48: return mm_w_t<48>(dy, x, B, J, dW);
+    case 64: return mm_w_t<64>(dy, x, B, J, dW);
+    default: return mm_w_generic(dy, x, B, J, K, dW);
   }
 }
 
