@@ -50,7 +50,7 @@ def run_nerf_bench(out_dir: Path, quick: bool = False, presets: tuple[str, ...] 
     for preset in presets:
         run_dir = out_dir / "runs" / preset
         ctx = StageContext(out_dir=run_dir, threads=threads, resume=False,
-                           on_event=lambda k, d: _log(preset, k, d))
+                           on_event=lambda k, d, p=preset: _log(p, k, d))
         opts = dict(options or {})
         if quick:
             opts.setdefault("max_seconds", 30)
