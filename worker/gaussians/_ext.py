@@ -16,7 +16,7 @@ from pathlib import Path
 from types import ModuleType
 
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = [CSRC / "raster.cpp", CSRC / "project.cpp"]
+SOURCES = [CSRC / "raster.cpp", CSRC / "project.cpp", CSRC / "loss.cpp"]
 _lock = threading.Lock()
 _module: ModuleType | None = None
 

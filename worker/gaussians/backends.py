@@ -313,3 +313,30 @@ class _Null:
 
 def focal_to_fov(focal: float, pixels: int) -> float:
     return 2 * math.atan(pixels / (2 * focal))
+
+
+class _FusedLoss(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pred, gt, ssim_weight):
+        from worker.gaussians import _ext
+
+        loss, grad, l1, ss = _ext.load().l1_ssim_loss(pred.detach(), gt, float(ssim_weight))
+        ctx.save_for_backward(grad)
+        return loss
+
+    @staticmethod
+    def backward(ctx, g):
+        (grad,) = ctx.saved_tensors
+        return grad * g, None, None
+
+
+def l1_ssim_loss(pred: torch.Tensor, gt: torch.Tensor, ssim_weight: float, backend: str = "cpu") -> torch.Tensor:
+    """(1-w)·L1 + w·(1-SSIM), SSIM as worker.evaluate.ssim_map; native on the cpu backend."""
+    if backend == "cpu":
+        return _FusedLoss.apply(pred, gt, ssim_weight)
+    from worker.evaluate import ssim_map
+
+    l1 = (pred - gt).abs().mean()
+    if ssim_weight <= 0:
+        return l1
+    return (1 - ssim_weight) * l1 + ssim_weight * (1 - ssim_map(pred, gt).mean())

@@ -112,7 +112,9 @@ def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator) ->
 class Adam:
     """Adam over the parameter dict whose state follows densification (index / append rows)."""
 
-    def __init__(self, params: dict[str, torch.Tensor], lrs: dict[str, float], eps: float = 1e-15):
+    def __init__(self, params: dict[str, torch.Tensor], lrs: dict[str, float], eps: float = 1e-15,
+                 native: bool = False):
+        self.native = native
         self.params = params
         self.lrs = dict(lrs)
         self.eps = eps
@@ -126,9 +128,19 @@ class Adam:
         self.t += 1
         bc1 = 1 - self.b1 ** self.t
         bc2 = 1 - self.b2 ** self.t
+        ext = None
+        if self.native:
+            from worker.gaussians import _ext
+
+            ext = _ext.load()
         for k, p in self.params.items():
             g = p.grad
             if g is None:
+                continue
+            if ext is not None and p.device.type == "cpu":
+                ext.adam_step(p.data, g.contiguous(), self.m[k], self.v[k], self.lrs[k], self.b1, self.b2,
+                              self.eps, self.t)
+                p.grad = None
                 continue
             m, v = self.m[k], self.v[k]
             m.mul_(self.b1).add_(g, alpha=1 - self.b1)
@@ -213,6 +225,8 @@ def _budget(scene: Scene, cfg: GaussiansConfig) -> int:
     if cfg.max_gaussians:
         return int(cfg.max_gaussians)
     n = len(scene.points)
+    if n < 100:  # random init: no SfM evidence of the scene's complexity, use the preset's ceiling
+        return int(cfg.max_budget)
     return int(min(cfg.max_budget, max(cfg.min_budget, cfg.budget_factor * n)))
 
 
@@ -290,7 +304,7 @@ class Trainer:
         rng = np.random.default_rng(cfg.seed)
         self.params = init_params(self.scene, cfg, rng)
         self.params = {k: v.detach().to(self.dev).requires_grad_(True) for k, v in self.params.items()}
-        self.opt = Adam(self.params, self._lrs(0.0))
+        self.opt = Adam(self.params, self._lrs(0.0), native=self.backend == "cpu")
         self.step = 0
         self.elapsed = 0.0
         self.curve: list[dict[str, Any]] = []
@@ -321,7 +335,7 @@ class Trainer:
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
-        self.opt = Adam(self.params, self._lrs(0.0))
+        self.opt = Adam(self.params, self._lrs(0.0), native=self.backend == "cpu")
         self.opt.load_state_dict(st["opt"])
         self.step, self.elapsed, self.curve = st["step"], st["elapsed"], list(st["curve"])
         self.gen = torch.Generator()
@@ -517,12 +531,17 @@ class Trainer:
         with tm("backward"):
             loss.backward()
         st = info["stats"]
+        tm.add("project_fwd_kernel", st.get("project_s", 0.0))
+        tm.add("project_bwd_kernel", st.get("project_bwd_s", 0.0))
         tm.add("bin_sort", st.get("bin_s", 0.0))
         tm.add("raster_fwd_kernel", st.get("raster_s", 0.0))
         tm.add("raster_bwd_kernel", st.get("raster_bwd_s", 0.0))
         with tm("densify_stats"):
-            if f < cfg.densify_until_frac and info["means2d"] is not None and info["means2d"].grad is not None:
-                g = info["means2d"].grad.detach()
+            g = info["stats"].get("means2d_grad")
+            if g is None and info["means2d"] is not None:
+                g = info["means2d"].grad
+            if f < cfg.densify_until_frac and g is not None:
+                g = g.detach()
                 g = torch.stack([g[:, 0] * cam.width * 0.5, g[:, 1] * cam.height * 0.5], dim=-1).norm(dim=-1)
                 vis = info["visible"].to(g.device)
                 self.grad_acc[vis.cpu()] += g[vis].cpu()

@@ -17,6 +17,11 @@
 #include <cstring>
 #include <vector>
 
+// Threads for our parallel regions, independent of torch's intra-op setting (torch ops run best with one
+// thread on a small shared machine; these kernels scale over tiles).
+int g_threads = 0;
+int threads() { return g_threads > 0 ? g_threads : omp_get_max_threads(); }
+
 namespace {
 
 constexpr int TILE = 16;
@@ -79,11 +84,10 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   const int64_t nv = static_cast<int64_t>(order.size());
 
   // counting sort into tiles, in depth order, parallel over chunks of the depth-sorted list
-  const int nthreads = std::max(1, omp_get_max_threads());
+  const int nthreads = std::max(1, threads());
   std::vector<int32_t> counts(static_cast<size_t>(nthreads) * ntiles, 0);
 #pragma omp parallel num_threads(nthreads)
-  {
-    const int t = omp_get_thread_num();
+  for (int t = omp_get_thread_num(); t < nthreads; t += omp_get_num_threads()) {
     const int64_t lo = nv * t / nthreads, hi = nv * (t + 1) / nthreads;
     int32_t* c = counts.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
@@ -108,8 +112,7 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   auto ids = torch::empty({total}, torch::kInt32);
   int32_t* idp = ids.data_ptr<int32_t>();
 #pragma omp parallel num_threads(nthreads)
-  {
-    const int t = omp_get_thread_num();
+  for (int t = omp_get_thread_num(); t < nthreads; t += omp_get_num_threads()) {
     const int64_t lo = nv * t / nthreads, hi = nv * (t + 1) / nthreads;
     int32_t* s = start.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
@@ -198,7 +201,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   const int ntiles = bins.tiles_x * bins.tiles_y;
   const int tiles_x = bins.tiles_x;
 
-#pragma omp parallel for schedule(dynamic, 1)
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
   for (int tile = 0; tile < ntiles; ++tile) {
     v8f T[NV], CR[NV], CG[NV], CB[NV], LK[NV];
     v8i ACT[NV];
@@ -282,7 +285,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int ntiles = tiles_x * tiles_y;
   constexpr int NG = 10;  // mx, my, a, b, c, o, r, g, b, |dmean|
-  const int nthreads = std::max(1, omp_get_max_threads());
+  const int nthreads = std::max(1, threads());
   std::vector<float> buf(static_cast<size_t>(nthreads) * n * NG, 0.f);
   std::vector<double> gbg(static_cast<size_t>(nthreads) * 3, 0.0);
 
@@ -392,7 +395,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float* gcol = g_colors.data_ptr<float>();
   float* go = g_opac.data_ptr<float>();
   float* ga = g_abs.data_ptr<float>();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(nthreads)
   for (int64_t i = 0; i < n; ++i) {
     float acc[NG] = {0};
     for (int t = 0; t < nthreads; ++t) {
@@ -411,7 +414,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   return {g_means, g_conics, g_colors, g_opac, g_bg, g_abs};
 }
 
-int64_t num_threads() { return omp_get_max_threads(); }
+int64_t num_threads() { return threads(); }
+void set_num_threads(int64_t n) { g_threads = static_cast<int>(n); }
 
 // project.cpp
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales,
@@ -427,12 +431,16 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
                                             torch::Tensor g_opac);
 void adam_step(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::Tensor v, double lr, double b1,
                double b2, double eps, int64_t t);
+// loss.cpp
+std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, double ssim_weight);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
   mod.def("rasterize_forward", &rasterize_forward, "tiled gaussian rasterizer, forward");
   mod.def("rasterize_backward", &rasterize_backward, "tiled gaussian rasterizer, backward");
   mod.def("num_threads", &num_threads);
+  mod.def("set_num_threads", &set_num_threads);
   mod.def("project_forward", &project_forward, "EWA projection + SH colour, forward");
   mod.def("project_backward", &project_backward, "EWA projection + SH colour, backward");
   mod.def("adam_step", &adam_step, "fused in-place Adam step");
+  mod.def("l1_ssim_loss", &l1_ssim_loss, "(1-w) L1 + w (1 - SSIM) and its gradient");
 }
