@@ -6,6 +6,7 @@ import { CHUNK_THRESHOLD, PART_SIZE, uploadChunked, type ChunkTransport } from "
 import { clear, h } from "../lib/dom";
 import { formatBytes } from "../lib/format";
 import { renderOptionsForm, type OptionsForm } from "../lib/optionsForm";
+import { planRequests } from "../lib/uploadPlan";
 import { go } from "../main";
 
 const BATCH_FILES = 6;
@@ -49,10 +50,6 @@ interface Row {
   status: HTMLElement;
   why: HTMLElement;
   done: boolean;
-}
-
-function fileIsVideoOrZip(f: File): boolean {
-  return /^video\//.test(f.type) || /\.(zip|mp4|mov|m4v|webm|mkv|avi)$/i.test(f.name);
 }
 
 /** Files from a drop, walking dropped folders. */
@@ -296,24 +293,11 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
 
   const enqueue = (files: File[]) => {
     if (!files.length) return;
-    let batch: Row[] = [];
-    let bytes = 0;
-    const flush = () => {
-      if (batch.length) queue.push(batch);
-      batch = [];
-      bytes = 0;
-    };
-    for (const f of files) {
-      const row = addRow(f);
-      if (f.size >= chunkLimits().threshold || fileIsVideoOrZip(f)) {
-        queue.push([row]);
-        continue;
-      }
-      if (batch.length >= BATCH_FILES || bytes + f.size > BATCH_BYTES) flush();
-      batch.push(row);
-      bytes += f.size;
+    const rowOf = new Map<File, Row>(files.map((f) => [f, addRow(f)]));
+    const { threshold } = chunkLimits();
+    for (const r of planRequests(files, { batchFiles: BATCH_FILES, batchBytes: BATCH_BYTES, chunkThreshold: threshold })) {
+      queue.push(r.kind === "chunked" ? [rowOf.get(r.file)!] : r.files.map((f) => rowOf.get(f)!));
     }
-    flush();
     pump();
   };
 
