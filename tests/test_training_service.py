@@ -1,0 +1,106 @@
+"""Training jobs through the service with real processes: known poses uploaded over HTTP, a gaussians job
+followed to the end, frames over the WebSocket stream, and a serve process tree SIGKILLed mid-training that
+resumes from its checkpoint after a restart."""
+
+import asyncio
+import json
+import os
+import signal
+import time
+
+import httpx
+import pytest
+
+from tests.conftest import start_server, wait_job
+
+N_IMAGES = 24
+FAST = {"max_seconds": 15, "downscale": 4, "checkpoint_seconds": 2}
+
+
+def lego_scene(c: httpx.Client, datasets) -> str:
+    lego = datasets / "nerf_synthetic_lego"
+    meta = json.loads((lego / "transforms_train.json").read_text())
+    meta["frames"] = meta["frames"][:N_IMAGES]
+    scene = c.post("/api/v1/scenes", json={"name": "lego"}).json()
+    files = [("files", (f"{f['file_path'].rsplit('/', 1)[-1]}.png",
+                        (lego / (f["file_path"] + ".png")).read_bytes(), "image/png")) for f in meta["frames"]]
+    assert c.post(f"/api/v1/scenes/{scene['id']}/images", files=files).json()["accepted"] == N_IMAGES
+    bad = c.post(f"/api/v1/scenes/{scene['id']}/poses", json={"frames": [{"file_path": "x"}]})
+    assert bad.status_code == 422 and bad.json()["code"] == "POSES_INVALID"
+    r = c.post(f"/api/v1/scenes/{scene['id']}/poses", json=meta).json()
+    assert r["matched"] == N_IMAGES and r["images_without_pose"] == []
+    return scene["id"]
+
+
+async def stream_one_frame(url: str, token: str, job_id: str, pose: list[float]) -> tuple[dict, bytes]:
+    import websockets
+
+    ws_url = url.replace("http://", "ws://") + f"/api/v1/jobs/{job_id}/stream?access_token={token}"
+    async with websockets.connect(ws_url) as ws:
+        await ws.send(json.dumps({"pose": pose, "w": 96, "h": 72, "fov": 40, "seq": 1}))
+        await ws.send(json.dumps({"pose": pose, "w": 128, "h": 96, "fov": 40, "seq": 2}))
+        while True:
+            head = json.loads(await asyncio.wait_for(ws.recv(), 60))
+            assert "error" not in head, head
+            frame = await asyncio.wait_for(ws.recv(), 60)
+            if head["seq"] == 2:
+                return head, frame
+
+
+@pytest.mark.slow
+def test_gaussians_job_with_known_poses_streams_and_exports(live_server, datasets):
+    import cv2
+    import numpy as np
+
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {live_server.token}"},
+                      timeout=120) as c:
+        scene_id = lego_scene(c, datasets)
+        job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": "gaussians", "preset": "preview",
+                                                             "options": FAST})
+        assert job.status_code == 201, job.text
+        job = wait_job(lambda p: c.get(p), job.json()["id"], timeout=600)
+        assert job["state"] == "succeeded", job
+        m = job["metrics"]
+        assert 0 < m["psnr"] < 100 and m["n_gaussians"] > 0 and m["model_bytes"] > 0 and m["train_seconds"] > 0
+        assert len(m.get("curve", [])) >= 1
+        names = {a["name"] for a in c.get(f"/api/v1/jobs/{job['id']}/artifacts").json()["items"]}
+        assert {"splat.ply", "scene.splat", "cameras.json", "metrics.json", "report.json"} <= names
+        cams = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json").content)["cameras"]
+        pose = [x for row in cams[0]["c2w"] for x in row]
+        head, frame = asyncio.run(stream_one_frame(live_server.url, live_server.token, job["id"], pose))
+        img = cv2.imdecode(np.frombuffer(frame, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape[:2] == (96, 128) and img.std() > 5  # a rendered object, not a blank frame
+        r = c.get(f"/api/v1/jobs/{job['id']}/render", params={"pose": "train:0", "w": 64, "h": 64})
+        assert r.status_code == 200 and r.content[:2] == b"\xff\xd8"
+
+
+@pytest.mark.slow
+def test_serve_killed_mid_training_resumes_from_checkpoint(tmp_path, datasets):
+    data = tmp_path / "data"
+    data.mkdir()
+    srv = start_server(data)
+    try:
+        h = {"Authorization": f"Bearer {srv.token}"}
+        with httpx.Client(base_url=srv.url, headers=h, timeout=120) as c:
+            scene_id = lego_scene(c, datasets)
+            job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={
+                "method": "gaussians", "preset": "preview", "options": {**FAST, "max_seconds": 30}}).json()
+            ckpt = data / "jobs" / job["id"] / "model"
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline and not any(ckpt.glob("*")):
+                time.sleep(0.5)
+            assert any(ckpt.glob("*")), c.get(f"/api/v1/jobs/{job['id']}").json()
+            time.sleep(1)
+        os.killpg(srv.proc.pid, signal.SIGKILL)  # server, embedded worker and job process, all at once
+        srv.proc.wait()
+        srv = start_server(data)  # same data dir: the lease runs out, the reaper re-queues, training resumes
+        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {srv.token}"}, timeout=120) as c:
+            final = wait_job(lambda p: c.get(p), job["id"], timeout=600)
+            assert final["state"] == "succeeded", final
+            assert final["attempts"] >= 2
+            assert final["metrics"].get("resumed_from_step", 0) > 0
+            assert c.get(f"/api/v1/scenes/{scene_id}").json()["n_images"] == N_IMAGES
+            names = {a["name"] for a in c.get(f"/api/v1/jobs/{job['id']}/artifacts").json()["items"]}
+            assert "splat.ply" in names
+    finally:
+        srv.stop()
