@@ -17,6 +17,9 @@ class GaussiansConfig:
     min_budget: int = 20_000
     max_budget: int = 150_000
     init_random: int = 30_000  # random points inside the cameras' frustums when the scene has none
+    init_extent: float = 0.7  # random init inside ± init_extent × scene radius
+    init_color: str = "gray"  # gray (0.5 ± noise: fog that starts neutral) | random
+    init_opacity: float = 0.1
     # model
     sh_degree: int = 3
     sh_up_fracs: tuple[float, ...] = (0.15, 0.3, 0.45)  # budget fraction at which each SH band is switched on

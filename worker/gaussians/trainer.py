@@ -18,9 +18,9 @@ import torch
 
 from worker.context import StageContext, free_cores, write_json
 from worker.errors import PipelineError, Warning_
-from worker.evaluate import evaluate_views, psnr, ssim_map
+from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
-from worker.gaussians.backends import CamT, pick_backend, render
+from worker.gaussians.backends import CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.scene import Camera, Scene, load_image
 
@@ -57,10 +57,10 @@ def _knn_scale(points: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(d[:, 1:] ** 2, axis=1)).clip(1e-4, None).astype(np.float32)
 
 
-def random_points_in_frustums(scene: Scene, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform points in the scene's bounds, kept when at least two training cameras see them."""
+def random_points_in_frustums(scene: Scene, n: int, rng: np.random.Generator, extent: float = 1.0) -> np.ndarray:
+    """Uniform points in the scene's bounds (× extent), kept when at least two training cameras see them."""
     cams = scene.train or scene.cameras
-    r = float(scene.radius)
+    r = float(scene.radius) * extent
     out: list[np.ndarray] = []
     have = 0
     for _ in range(50):
@@ -91,8 +91,11 @@ def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator) ->
         cols = np.asarray(scene.colors, np.float32) / 255.0 if len(scene.colors) == len(pts) else \
             np.full((len(pts), 3), 0.5, np.float32)
     else:
-        pts = random_points_in_frustums(scene, cfg.init_random, rng)
-        cols = rng.uniform(0, 1, size=(len(pts), 3)).astype(np.float32)
+        pts = random_points_in_frustums(scene, cfg.init_random, rng, cfg.init_extent)
+        if cfg.init_color == "random":
+            cols = rng.uniform(0, 1, size=(len(pts), 3)).astype(np.float32)
+        else:
+            cols = np.full((len(pts), 3), 0.5, np.float32) + rng.normal(0, 0.05, size=(len(pts), 3)).astype(np.float32)
     n = len(pts)
     scale = _knn_scale(pts)
     k = (cfg.sh_degree + 1) ** 2 - 1
@@ -102,7 +105,7 @@ def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator) ->
         "means": torch.from_numpy(pts.copy()),
         "scales": torch.from_numpy(np.log(np.repeat(scale[:, None], 3, axis=1))),
         "quats": torch.from_numpy(quats),
-        "opacities": torch.full((n,), math.log(0.1 / 0.9)),
+        "opacities": torch.full((n,), math.log(cfg.init_opacity / (1 - cfg.init_opacity))),
         "sh0": torch.from_numpy(((cols - 0.5) / 0.28209479177387814)[:, None, :].astype(np.float32)),
         "shN": torch.zeros((n, k, 3)),
     }
@@ -436,17 +439,30 @@ class Trainer:
     def run(self) -> dict[str, Any]:
         cfg, ctx = self.cfg, self.ctx
         threads = ctx.threads if ctx.threads and ctx.threads > 1 else free_cores()
-        torch.set_num_threads(max(1, threads))
+        prev_threads = torch.get_num_threads()
+        if self.backend == "cpu":
+            from worker.gaussians import _ext
+
+            with self.timer("compile"):
+                _ext.load().set_num_threads(max(1, threads))
+            # the native kernels use all the cores; torch's own ops stay on one thread (its thread pool's
+            # wake-ups cost more than they save on small tensors, measured 5-10x on 2 shared vCPUs)
+            torch.set_num_threads(1)
+        else:
+            torch.set_num_threads(max(1, threads))
+        self.threads = threads
+        try:
+            return self._run()
+        finally:
+            torch.set_num_threads(prev_threads)
+
+    def _run(self) -> dict[str, Any]:
+        cfg, ctx = self.cfg, self.ctx
         ckpt = self.out_dir / "model" / CKPT
         if ctx.resume and ckpt.exists():
             self.load(torch.load(ckpt, weights_only=False))
         else:
             self.fresh()
-        if self.backend == "cpu":
-            from worker.gaussians import _ext
-
-            with self.timer("compile"):
-                _ext.load()
         stopped = "budget"
         eval_every = cfg.max_seconds / max(1, cfg.eval_points)
         next_eval = (math.floor(self.elapsed / eval_every) + 1) * eval_every if self.curve else 0.0
@@ -517,10 +533,8 @@ class Trainer:
         deg = self.sh_degree(f)
         image, info = render(p, camt, self.backend, bg, deg, timer=tm)
         with tm("loss"):
-            l1 = (image - gt).abs().mean()
-            loss = l1
-            if cfg.ssim_weight > 0 and f >= cfg.ssim_from_frac:
-                loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * (1 - ssim_map(image, gt).mean())
+            w = cfg.ssim_weight if f >= cfg.ssim_from_frac else 0.0
+            loss = l1_ssim_loss(image, gt, w, self.backend)
             if cfg.opacity_reg > 0:
                 loss = loss + cfg.opacity_reg * torch.sigmoid(p["opacities"]).mean()
             if cfg.scale_reg > 0:
@@ -575,7 +589,7 @@ class Trainer:
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,
-            "sh_degree": final_deg, "threads": torch.get_num_threads(),
+            "sh_degree": final_deg, "threads": self.threads,
             "profile_ms_per_step": {k: round(v, 3) for k, v in sorted(per_step.items())},
             "profile_seconds": {k: round(v, 3) for k, v in sorted(prof.items())},
             "config": cfg.to_dict(),
