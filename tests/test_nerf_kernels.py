@@ -88,13 +88,14 @@ def test_composite_infer_carries_state_like_one_pass():
     assert torch.allclose(1 - T, ref_o, atol=1e-5)
 
 
-@pytest.mark.parametrize("E,H,G", [(32, 64, 16), (16, 32, 8)])
-def test_fused_mlp_matches_torch(E, H, G):
+@pytest.mark.parametrize("E,H,G,layers", [(32, 64, 16, 2), (16, 32, 8, 2), (32, 64, 16, 1)])
+def test_fused_mlp_matches_torch(E, H, G, layers):
     torch.manual_seed(0)
     N = 1000  # not a multiple of the block size
     enc = (torch.randn(N, E) * 0.5).requires_grad_()
     sh = torch.randn(N, 16)
-    ws = [(torch.randn(o, i) / i**0.5).requires_grad_() for o, i in ((H, E), (G, H), (H, G + 16), (H, H), (3, H))]
+    shapes = [(H, E), (G, H), (H, G + 16)] + [(H, H)] * (layers - 1) + [(3, H)]
+    ws = [(torch.randn(o, i) / i**0.5).requires_grad_() for o, i in shapes]
     sa, ra = kernels.mlp_torch(enc, sh, ws)
     sb, rb = kernels.mlp_native(enc, sh, ws)
     assert torch.allclose(sa, sb, rtol=1e-4, atol=1e-5) and torch.allclose(ra, rb, atol=1e-5)

@@ -36,6 +36,7 @@ class NerfConfig:
     max_resolution: int = 0  # 0: resolution_factor × the pixel footprint resolution of the scene cube
     resolution_factor: float = 2.0
     hidden: int = 64
+    color_layers: int = 2  # hidden layers of the colour MLP (1 or 2)
     # sampling
     occupancy_resolution: int = 128
     occupancy_update_every: int = 16
@@ -92,6 +93,7 @@ _HELP = {
     "max_resolution": "finest grid resolution (0: sized from the scene extent and the image resolution)",
     "resolution_factor": "finest resolution as a multiple of the pixel footprint resolution",
     "hidden": "MLP width",
+    "color_layers": "hidden layers of the colour MLP",
     "occupancy_resolution": "occupancy grid cells per side (empty-space skipping)",
     "occupancy_update_every": "steps between occupancy grid updates",
     "steps_per_diagonal": "ray-marching steps across the scene cube's diagonal",
@@ -112,7 +114,7 @@ _RANGES = {
     "max_seconds": (1, 86400), "max_steps": (0, 10_000_000), "early_stop_patience": (0, 100),
     "early_stop_min_delta": (0.0, 5.0), "n_levels": (1, 24), "log2_hashmap_size": (10, 24),
     "base_resolution": (2, 128), "max_resolution": (0, 8192), "resolution_factor": (0.25, 8.0),
-    "hidden": (16, 256), "occupancy_resolution": (16, 256), "occupancy_update_every": (1, 1000),
+    "hidden": (16, 256), "color_layers": (1, 2), "occupancy_resolution": (16, 256), "occupancy_update_every": (1, 1000),
     "steps_per_diagonal": (64, 4096), "samples_per_step": (1024, 1 << 22), "lr": (1e-5, 1.0),
     "train_scale": (0.05, 1.0), "eval_every_seconds": (1, 3600), "eval_max_views": (0, 100_000),
     "mesh_resolution": (32, 1024), "mesh_threshold": (0.0, 1e4), "mesh_faces": (100, 10_000_000),

@@ -53,7 +53,7 @@ class NerfField(nn.Module):
     """sigma, rgb = field(x01, dirs): x01 in [0,1]^3 (the scene cube), unit directions in the scene frame."""
 
     def __init__(self, n_levels: int = 16, log2_size: int = 19, base_res: int = 16, max_res: int = 1024,
-                 hidden: int = 64, geo_feat: int = 16, seed: int = 0):
+                 hidden: int = 64, geo_feat: int = 16, seed: int = 0, color_layers: int = 2):
         super().__init__()
         self.res, self.offsets = level_layout(n_levels, log2_size, base_res, max_res)
         g = torch.Generator().manual_seed(seed)
@@ -63,9 +63,10 @@ class NerfField(nn.Module):
         enc = 2 * n_levels
         self.sigma_net = nn.Sequential(nn.Linear(enc, hidden, bias=False), nn.ReLU(),
                                        nn.Linear(hidden, geo_feat, bias=False))
-        self.color_net = nn.Sequential(nn.Linear(geo_feat + 16, hidden, bias=False), nn.ReLU(),
-                                       nn.Linear(hidden, hidden, bias=False), nn.ReLU(),
-                                       nn.Linear(hidden, 3, bias=False))
+        layers: list[nn.Module] = [nn.Linear(geo_feat + 16, hidden, bias=False), nn.ReLU()]
+        for _ in range(color_layers - 1):
+            layers += [nn.Linear(hidden, hidden, bias=False), nn.ReLU()]
+        self.color_net = nn.Sequential(*layers, nn.Linear(hidden, 3, bias=False))
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             for m in self.modules():
@@ -82,8 +83,8 @@ class NerfField(nn.Module):
         return self.use_native and x.device.type == "cpu" and kernels.native() is not None
 
     def weights(self) -> list[torch.Tensor]:
-        return [self.sigma_net[0].weight, self.sigma_net[2].weight, self.color_net[0].weight,
-                self.color_net[2].weight, self.color_net[4].weight]
+        return [self.sigma_net[0].weight, self.sigma_net[2].weight,
+                *[m.weight for m in self.color_net if isinstance(m, nn.Linear)]]
 
     def density_only(self, x01: torch.Tensor) -> torch.Tensor:
         if self._native(x01) and not torch.is_grad_enabled():

@@ -218,18 +218,19 @@ def composite_infer(sigma, rgb, dts, counts, T, color, t_thresh: float = 1e-4) -
 # ----------------------------------------------------------------------------------------- fused MLPs
 def mlp_torch(enc, sh, weights):
     """Reference of the fused kernel: the field's MLPs on the encoding and SH of the directions."""
-    W1, W2, C1, C2, C3 = weights
+    W1, W2, C1, *mid, C3 = weights
     h = torch.relu(enc @ W1.T) @ W2.T
     sigma = torch.exp(h[:, 0].clamp(-15.0, 15.0))
     b = torch.relu(torch.cat([h, sh], 1) @ C1.T)
-    b = torch.relu(b @ C2.T)
+    for C in mid:
+        b = torch.relu(b @ C.T)
     return sigma, torch.sigmoid(b @ C3.T)
 
 
 class _MLPFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, enc, sh, W1, W2, C1, C2, C3):
-        ws = [W1.detach(), W2.detach(), C1.detach(), C2.detach(), C3.detach()]
+    def forward(ctx, enc, sh, *weights):
+        ws = [w.detach() for w in weights]
         sigma, rgb = native(required=True).mlp_fwd(enc, sh, ws)
         ctx.save_for_backward(enc, sh, *ws)
         return sigma, rgb

@@ -47,7 +47,7 @@ class Model:
         self.max_res = max_res
         self.device = device
         self.field = NerfField(cfg.n_levels, cfg.log2_hashmap_size, cfg.base_resolution, max_res,
-                               cfg.hidden, seed=cfg.seed).to(device)
+                               cfg.hidden, seed=cfg.seed, color_layers=cfg.color_layers).to(device)
         self.dt = 2 * math.sqrt(3) * bound / cfg.steps_per_diagonal
         self.grid = OccupancyGrid(cfg.occupancy_resolution, bound, 0.01 / self.dt, device)
         self.bg = torch.tensor(bg, dtype=torch.float32, device=device)
@@ -250,7 +250,8 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
         state["step"] += 1
         state["samples"] += n_s
         state["ema_spr"] = 0.9 * state["ema_spr"] + 0.1 * max(1.0, n_s / n_rays)
-        if state["step"] % cfg.occupancy_update_every == 0 or state["step"] == 1:
+        early = state["step"] < 8 * cfg.occupancy_update_every and state["step"] % 4 == 0
+        if state["step"] % cfg.occupancy_update_every == 0 or state["step"] == 1 or early:
             model.grid.update(model.density01, cfg.occupancy_samples, gen)
         state["train_time"] += time.perf_counter() - t0
         state["rng"] = gen.get_state()

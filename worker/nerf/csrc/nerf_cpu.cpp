@@ -418,6 +418,7 @@ inline void mm_w(const float* dy, const float* x, int B, int J, int K, float* dW
 
 struct Net {
   int E, H, G, D;  // encoding width, hidden width, geo features, direction features
+  bool two;        // two hidden colour layers (else one: C2 absent)
   const float *W1t, *W2t, *C1t, *C2t, *C3t;  // transposed [in][out] for the forward
   const float *W1, *W2, *C1, *C2, *C3;       // torch layout [out][in] for the backward
 };
@@ -439,13 +440,22 @@ inline void forward_block(const Net& n, const float* enc, const float* sh, int B
     for (int d = 0; d < n.D; ++d) A.x2[b * X + n.G + d] = sh[(int64_t)b * n.D + d];
   }
   mm(A.x2.data(), B, X, n.C1t, n.H, A.b1.data(), true);
-  mm(A.b1.data(), B, n.H, n.C2t, n.H, A.b2.data(), true);
-  mm(A.b2.data(), B, n.H, n.C3t, 3, A.o.data(), false);
+  const float* last = A.b1.data();
+  if (n.two) {
+    mm(A.b1.data(), B, n.H, n.C2t, n.H, A.b2.data(), true);
+    last = A.b2.data();
+  }
+  mm(last, B, n.H, n.C3t, 3, A.o.data(), false);
   for (int i = 0; i < B * 3; ++i) rgb[i] = 1.f / (1.f + std::exp(-A.o[i]));
 }
 
-Net make_net(const std::vector<torch::Tensor>& w, const std::vector<torch::Tensor>& wt, int64_t D) {
+Net make_net(std::vector<torch::Tensor> w, std::vector<torch::Tensor> wt, int64_t D) {
   Net n;
+  n.two = w.size() == 5;
+  if (!n.two) {  // [W1, W2, C1, C3]: put C3 in the last slot, C2 unused
+    w.insert(w.begin() + 3, w[2]);
+    wt.insert(wt.begin() + 3, wt[2]);
+  }
   n.H = (int)w[0].size(0);
   n.E = (int)w[0].size(1);
   n.G = (int)w[1].size(0);
@@ -534,14 +544,16 @@ std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vec
   const Net n = make_net(w, wt, sh.size(1));
   const int64_t N = enc.size(0);
   const int X = n.G + n.D;
+  const int nw = (int)w.size();
   auto d_enc = torch::empty({N, n.E}, enc.options());
   std::vector<torch::Tensor> gw;
   for (auto& t : w) gw.push_back(torch::zeros_like(t));
+  if (nw == 4) gw.insert(gw.begin() + 3, torch::zeros({0}, enc.options()));
   const float *pe = enc.data_ptr<float>(), *ps = sh.data_ptr<float>();
   const float *gs = g_sigma.data_ptr<float>(), *gr = g_rgb.data_ptr<float>();
   float* de = d_enc.data_ptr<float>();
   const int64_t nb = (N + BLK - 1) / BLK;
-  const int64_t sizes[5] = {n.H * n.E, n.G * n.H, n.H * X, n.H * n.H, 3 * n.H};
+  const int64_t sizes[5] = {n.H * n.E, n.G * n.H, n.H * X, n.two ? n.H * n.H : 0, 3 * n.H};
   const int nt = omp_get_max_threads();
   std::vector<std::vector<std::vector<float>>> per(nt);
 #pragma omp parallel num_threads(nt)
@@ -558,11 +570,16 @@ std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vec
       const int B = (int)std::min<int64_t>(BLK, N - s0);
       forward_block(n, pe + s0 * n.E, ps + s0 * n.D, B, A, sig.data(), rgb.data());
       for (int i = 0; i < B * 3; ++i) dout[i] = gr[s0 * 3 + i] * rgb[i] * (1.f - rgb[i]);
-      mm_w(dout.data(), A.b2.data(), B, 3, n.H, lg[4].data());
-      mm(dout.data(), B, 3, n.C3, n.H, db2.data(), false);
-      for (int i = 0; i < B * n.H; ++i) db2[i] = A.b2[i] > 0.f ? db2[i] : 0.f;
-      mm_w(db2.data(), A.b1.data(), B, n.H, n.H, lg[3].data());
-      mm(db2.data(), B, n.H, n.C2, n.H, db1.data(), false);
+      if (n.two) {
+        mm_w(dout.data(), A.b2.data(), B, 3, n.H, lg[4].data());
+        mm(dout.data(), B, 3, n.C3, n.H, db2.data(), false);
+        for (int i = 0; i < B * n.H; ++i) db2[i] = A.b2[i] > 0.f ? db2[i] : 0.f;
+        mm_w(db2.data(), A.b1.data(), B, n.H, n.H, lg[3].data());
+        mm(db2.data(), B, n.H, n.C2, n.H, db1.data(), false);
+      } else {
+        mm_w(dout.data(), A.b1.data(), B, 3, n.H, lg[4].data());
+        mm(dout.data(), B, 3, n.C3, n.H, db1.data(), false);
+      }
       for (int i = 0; i < B * n.H; ++i) db1[i] = A.b1[i] > 0.f ? db1[i] : 0.f;
       mm_w(db1.data(), A.x2.data(), B, n.H, X, lg[2].data());
       mm(db1.data(), B, n.H, n.C1, X, dx2.data(), false);
@@ -585,6 +602,7 @@ std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vec
       for (int64_t k = 0; k < sizes[i]; ++k) g[k] += per[t][i][k];
     }
   }
+  if (nw == 4) return {d_enc, gw[0], gw[1], gw[2], gw[4]};
   return {d_enc, gw[0], gw[1], gw[2], gw[3], gw[4]};
 }
 
