@@ -18,9 +18,9 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
     h("div", { class: "card table-wrap" },
       h("table", { "data-testid": "jobs-table" },
         h("thead", {}, h("tr", {},
-          h("th", {}, "Job"), h("th", {}, "Scene"), h("th", {}, "Method"), h("th", {}, "State"),
+          h("th", { class: "hide-narrow" }, "Job"), h("th", { class: "hide-narrow" }, "Scene"), h("th", {}, "Method"), h("th", {}, "State"),
           h("th", { class: "hide-narrow" }, "Stage"), h("th", {}, "Progress"), h("th", { class: "hide-narrow" }, "PSNR"),
-          h("th", { class: "hide-narrow" }, "Created"), h("th", {}, ""))),
+          h("th", { class: "hide-narrow" }, "Created"), h("th", { class: "hide-narrow" }, ""))),
         tbody),
       empty),
     ops,
@@ -33,13 +33,13 @@ export async function jobsPage(root: HTMLElement): Promise<() => void> {
 
   const rowFor = (job: Job): HTMLTableRowElement => {
     const sc = scenes.get(job.scene_id);
-    const actions = h("td", {},
+    const actions = h("td", { class: "hide-narrow" },
       h("a", { href: `#/jobs/${job.id}` }, "Details"),
       job.state === "succeeded" || job.state === "running" ? [" · ", h("a", { href: `#/view/${job.id}` }, "View")] : null);
     return h("tr", { "data-job": job.id, "data-state": job.state },
-      h("td", {}, h("a", { href: `#/jobs/${job.id}` }, h("code", {}, job.id.slice(0, 8)))),
-      h("td", {}, sc ? h("a", { href: `#/compare/${sc.id}` }, sc.name) : h("code", {}, job.scene_id.slice(0, 8))),
-      h("td", {}, `${job.method} · ${job.preset}`),
+      h("td", { class: "hide-narrow" }, h("a", { href: `#/jobs/${job.id}` }, h("code", {}, job.id.slice(0, 8)))),
+      h("td", { class: "hide-narrow" }, sc ? h("a", { href: `#/compare/${sc.id}` }, sc.name) : h("code", {}, job.scene_id.slice(0, 8))),
+      h("td", {}, h("a", { href: `#/jobs/${job.id}`, "aria-label": `Job ${job.id}: ${job.method} ${job.preset}` }, `${job.method} · ${job.preset}`)),
       h("td", {}, stateBadge(job.state), job.error ? h("div", { class: "error" }, h("small", {}, job.error.code)) : null),
       h("td", { class: "hide-narrow" }, job.stage ?? "–"),
       h("td", {}, progressCell(job)),
