@@ -2,7 +2,7 @@ import {
   api, authHeaders, ok, problemFromText,
   type FileResult, type Scene, type UploadResult, type UploadSession, type Warning,
 } from "../api/client";
-import { CHUNK_THRESHOLD, PART_SIZE, uploadChunked, type ChunkTransport } from "../lib/chunks";
+import { CHUNK_THRESHOLD, PART_SIZE, resumeKey, uploadChunked, type ChunkTransport } from "../lib/chunks";
 import { clear, h } from "../lib/dom";
 import { formatBytes } from "../lib/format";
 import { renderOptionsForm, type OptionsForm } from "../lib/optionsForm";
@@ -215,6 +215,7 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
       row.status.className = "st rejected";
       const e = err as { code?: string; message?: string; hint?: string };
       row.why.textContent = [e.code, e.message, e.hint].filter(Boolean).join(": ");
+      if (localStorage.getItem(resumeKey(scene?.id ?? "", row.file))) row.why.textContent += " · choose the file again to resume";
     }
   };
 
@@ -241,7 +242,10 @@ export async function uploadPage(root: HTMLElement, [sceneParam]: string[]): Pro
       // One chunked upload at a time (parts go in order; resumable after a reload).
       const p = chunkChain.then(async () => {
         row.status.textContent = "uploading (resumable)";
+        let first = true;
         const { result } = await uploadChunked(s.id, row.file, chunkTransport(s, row.file), localStorage, (sent, total) => {
+          if (first && sent > 0) row.status.textContent = `resuming at ${Math.round((sent / total) * 100)}%`;
+          first = false;
           row.bar.value = total ? sent / total : 0;
         }, limits.part);
         applyResult(batch, result);
