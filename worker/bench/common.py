@@ -1,0 +1,140 @@
+"""Shared pieces of the benchmark suites: the machine they ran on, one isolated reconstruction per run,
+the rows every suite writes (CSV column names are the contract of issue 8)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing as mp
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+COLUMNS = ["suite", "dataset", "method", "preset", "condition", "seed", "status", "error_code", "train_seconds",
+           "psnr", "ssim", "peak_rss_bytes", "model_bytes", "primitives", "stopped_because", "wall_seconds"]
+
+
+def machine_info() -> dict[str, Any]:
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = None
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            gpu = torch.cuda.get_device_name(0)
+    except Exception:
+        pass
+    return {"cores": os.cpu_count(), "cpu": cpu, "gpu": gpu, "python": platform.python_version(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def datasets_dir() -> Path:
+    from worker.datasets import datasets_dir as d
+
+    return d()
+
+
+def quick_lego(work: Path, n_train: int = 30, n_test: int = 6) -> Path:
+    """A trimmed copy of the lego set (a few train and test views) for --quick runs."""
+    import shutil
+
+    src = datasets_dir() / "nerf_synthetic_lego"
+    for split, n in (("train", n_train), ("test", n_test)):
+        meta = json.loads((src / f"transforms_{split}.json").read_text())
+        meta["frames"] = meta["frames"][:n]
+        (work / split).mkdir(parents=True, exist_ok=True)
+        for f in meta["frames"]:
+            shutil.copyfile(src / (f["file_path"] + ".png"), work / split / (Path(f["file_path"]).name + ".png"))
+        (work / f"transforms_{split}.json").write_text(json.dumps(meta))
+    return work
+
+
+def _child(kw: dict[str, Any], q) -> None:
+    """Runs in a fresh process so peak RSS and threads belong to this run alone."""
+    from worker.context import StageContext, free_cores, pick_device
+    from worker.errors import PipelineError
+    from worker.pipeline import ReconstructRequest, reconstruct
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    threads = free_cores()
+    torch.set_num_threads(threads)
+    ctx = StageContext(out_dir=Path(kw["out_dir"]), device=pick_device(kw.pop("device", "auto")), threads=threads,
+                       seed=kw.pop("seed", 0))
+    try:
+        reconstruct(ReconstructRequest(**kw), ctx)
+    except (PipelineError, Exception):  # the outcome, failures included, is in report.json
+        pass
+    q.put("done")
+
+
+def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, options: dict | None = None,
+                    eval_split: str = "auto", seed: int = 0, timeout: float = 7200) -> dict[str, Any]:
+    """One reconstruction in its own process. Returns its report.json and eval/metrics.json merged."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    kw = {"input_path": Path(input_path), "out_dir": Path(out_dir), "method": method, "preset": preset,
+          "options": dict(options or {}), "eval_split": eval_split, "seed": seed}
+    t0 = time.perf_counter()
+    p = ctx.Process(target=_child, args=(kw, q))
+    p.start()
+    p.join(timeout)
+    if p.is_alive():
+        p.kill()
+        p.join()
+    wall = time.perf_counter() - t0
+    report = _read(out_dir / "report.json") or {"status": "failed", "error": {"code": "TIMEOUT"}}
+    metrics = _read(out_dir / "eval" / "metrics.json") or {}
+    return {"report": report, "metrics": metrics, "wall_seconds": wall}
+
+
+def _read(p: Path) -> dict | None:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
+    rep, m = run["report"], run["metrics"]
+    err = rep.get("error") or {}
+    return {**fields, "status": rep.get("status"), "error_code": err.get("code"),
+            "train_seconds": m.get("train_seconds"), "psnr": m.get("psnr"), "ssim": m.get("ssim"),
+            "peak_rss_bytes": m.get("peak_rss_bytes") or rep.get("peak_rss_bytes"), "model_bytes": m.get("model_bytes"),
+            "primitives": m.get("n_gaussians") or m.get("n_params"), "stopped_because": m.get("stopped_because"),
+            "wall_seconds": run["wall_seconds"], "curve": m.get("curve", []),
+            "warnings": [w.get("code") for w in rep.get("warnings", [])]}
+
+
+def write_rows(out: Path, name: str, rows: list[dict[str, Any]], extra: dict[str, Any] | None = None) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(r.get(k)) for k in COLUMNS})
+    (out / f"{name}.json").write_text(json.dumps({"machine": machine_info(), **(extra or {}), "rows": rows},
+                                                 indent=1, default=str))
+
+
+def _fmt(v: Any) -> Any:
+    return f"{v:.4f}" if isinstance(v, float) else ("" if v is None else v)
+
+
+def plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as p
+
+    return p

@@ -1,0 +1,59 @@
+"""`photofield bench size`: the `auto` preset against fixed capacity budgets per dataset — the size-vs-PSNR
+curve and where `auto` lands on it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from worker.bench.common import datasets_dir, plt, quick_lego, row_from, run_reconstruct, write_rows
+from worker.bench.speed_accuracy import DATASETS
+
+BUDGETS = {"gaussians": ("max_gaussians", [10_000, 30_000, 100_000, 300_000]),
+           "nerf": ("log2_hashmap_size", [14, 16, 18, 19])}
+QUICK = {"gaussians": ("max_gaussians", [3_000])}
+QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
+
+
+def run_size_bench(out: Path, quick: bool = False) -> dict[str, Any]:
+    root = datasets_dir()
+    datasets = ["nerf_synthetic_lego"] if quick else ["nerf_synthetic_lego", "ngp_fox"]
+    budgets = QUICK if quick else BUDGETS
+    rows = []
+    for ds in datasets:
+        rel, split = DATASETS[ds]
+        inp = quick_lego(out / "quick-lego") if quick else root / rel
+        for method, (opt, values) in budgets.items():
+            base = dict(QUICK_OPTIONS) if quick else {}
+            for v in values:
+                run = run_reconstruct(inp, out / "runs" / f"{ds}-{method}-{opt}-{v}", method, "balanced",
+                                      {**base, opt: v}, split)
+                rows.append(row_from(run, suite="size", dataset=ds, method=method, preset="balanced",
+                                     condition=f"{opt}={v}", seed=0))
+            run = run_reconstruct(inp, out / "runs" / f"{ds}-{method}-auto", method, "auto", base, split)
+            rows.append(row_from(run, suite="size", dataset=ds, method=method, preset="auto", condition="auto",
+                                 seed=0))
+    write_rows(out, "size", rows, {"quick": quick})
+    chart(rows, out)
+    return {"runs": len(rows), "rows": [{k: r[k] for k in ("dataset", "method", "condition", "psnr", "model_bytes")}
+                                        for r in rows]}
+
+
+def chart(rows: list[dict[str, Any]], out: Path) -> None:
+    p = plt()
+    fig, ax = p.subplots(figsize=(7, 4.5))
+    for key in sorted({(r["dataset"], r["method"]) for r in rows}):
+        rs = [r for r in rows if (r["dataset"], r["method"]) == key and r.get("psnr") and r.get("model_bytes")]
+        fixed = sorted((r["model_bytes"] / 1e6, r["psnr"]) for r in rs if r["preset"] != "auto")
+        if fixed:
+            ax.plot(*zip(*fixed, strict=True), marker="o", label=f"{key[0][:12]} {key[1]} fixed budgets")
+        for r in rs:
+            if r["preset"] == "auto":
+                ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5,
+                           label=f"{key[0][:12]} {key[1]} auto")
+    ax.set(xlabel="model MB", ylabel="held-out PSNR (dB)", xscale="log", title="size vs accuracy")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "size.png", dpi=110)
+    p.close(fig)
