@@ -213,6 +213,61 @@ def test_browser_flow(live_server, datasets, tmp_path):
     assert not errors, "console errors:\n" + "\n".join(errors)
 
 
+def test_browser_resumable_upload(live_server, datasets, tmp_path):
+    """A zip sent in 1 MiB parts; the connection drops on a part; after a reload, choosing the file again
+    resumes the same session (only the missing parts are sent) and the zip's 16 images are accepted."""
+    import zipfile
+
+    from playwright.sync_api import expect, sync_playwright
+
+    ensure_web_built()
+    archive = tmp_path / "temple.zip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_STORED) as z:
+        for png in sorted((datasets / "middlebury_templeSparseRing").glob("*.png")):
+            z.write(png, png.name)
+    assert archive.stat().st_size > 3 * 1024 * 1024
+    sent: list[str] = []
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=str(CHROMIUM), args=ARGS, headless=True,
+            viewport={"width": 1280, "height": 800})
+        try:
+            page = ctx.pages[0] if ctx.pages else ctx.new_page()
+            page.set_default_timeout(30_000)
+            page.on("request", lambda r: sent.append(f"{r.method} {r.url.split('/api/v1')[-1]}")
+                    if "/uploads" in r.url else None)
+            page.goto(live_server.url + "/")
+            page.fill("#token", live_server.token)
+            page.keyboard.press("Enter")
+            page.locator("#nav").wait_for()
+            page.evaluate("localStorage.setItem('photofield.chunkBytes', String(1024 * 1024))")
+            page.goto(live_server.url + "/#/upload")
+            dropped = {"n": 0}
+
+            def drop_once(route):
+                if dropped["n"] == 0:
+                    dropped["n"] = 1
+                    route.abort()
+                else:
+                    route.continue_()
+
+            page.route("**/parts/2", drop_once)
+            page.set_input_files("[data-testid=file-input]", [str(archive)])
+            row = page.locator('li[data-name="temple.zip"][data-state=rejected]')
+            expect(row).to_contain_text("choose the file again to resume", timeout=60_000)
+            assert "/upload/" in page.url  # the scene exists; the page can be reloaded
+            page.reload()
+            page.set_input_files("[data-testid=file-input]", [str(archive)])
+            expect(page.locator("li[data-state=accepted]")).to_have_count(16, timeout=60_000)
+        finally:
+            ctx.close()
+    puts = [r for r in sent if r.startswith("PUT")]
+    sessions = {r.split("/")[2] for r in puts}
+    assert len(sessions) == 1, f"the upload did not resume its session: {sent}"
+    assert [r.rsplit("/", 1)[-1] for r in puts] == ["0", "1", "2", "2", "3"], sent
+    assert sum(r.startswith("POST") and r.endswith("/commit") for r in sent) == 1
+
+
 def test_web_client_is_served(live_server):
     """`photofield serve` answers the built client at /."""
     import httpx
