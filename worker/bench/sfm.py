@@ -216,14 +216,19 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")
     cmd = [exe, "automatic_reconstructor", "--workspace_path", str(ws), "--image_path", str(case["input"]),
            "--dense", "0", "--use_gpu", "0", "--num_threads", str(threads)]
+    import resource
+
     t0 = time.perf_counter()
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         status = "ok" if p.returncode == 0 else f"exit {p.returncode}"
     except subprocess.TimeoutExpired:
         status = "timeout"
     wall = time.perf_counter() - t0
-    res: dict[str, Any] = {"status": status, "wall_s": round(wall, 2), "registered": 0}
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res: dict[str, Any] = {"status": status, "wall_s": round(wall, 2), "registered": 0,
+                           "cpu_s": round(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime, 2)}
     import pycolmap
 
     best = None
@@ -273,6 +278,8 @@ def run_sfm_bench(out_dir: Path, quick: bool = False, colmap: bool | None = None
             row["colmap_cli"] = run_colmap_cli(case, work, threads)
             if row["colmap_cli"].get("wall_s"):
                 row["time_ratio_vs_colmap"] = round(row["wall_s"] / row["colmap_cli"]["wall_s"], 3)
+            if row["colmap_cli"].get("cpu_s") and row.get("cpu_seconds", {}).get("total"):
+                row["cpu_ratio_vs_colmap"] = round(row["cpu_seconds"]["total"] / row["colmap_cli"]["cpu_s"], 3)
         rows.append(row)
         shutil.rmtree(work / "sfm" / "images", ignore_errors=True)
         shutil.rmtree(work / "ingest", ignore_errors=True)
@@ -306,7 +313,7 @@ CSV_FIELDS = ["dataset", "status", "registered", "total", "matcher", "mapper", "
               "rot_err_median_deg", "rot_err_max_deg", "centre_err_median_rel", "focal_err_median_rel",
               "ingest_s", "features_s", "matching_s", "mapping_s", "undistort_s", "wall_s", "sfm_cpu_s", "meets_target",
               "colmap_status", "colmap_registered", "colmap_rot_err_median_deg", "colmap_wall_s",
-              "time_ratio_vs_colmap"]
+              "colmap_cpu_s", "time_ratio_vs_colmap", "cpu_ratio_vs_colmap"]
 
 
 def _flat(r: dict[str, Any]) -> dict[str, Any]:
@@ -326,7 +333,8 @@ def _flat(r: dict[str, Any]) -> dict[str, Any]:
         "sfm_cpu_s": r.get("cpu_seconds", {}).get("total"), "meets_target": r.get("meets_target"),
         "colmap_status": c.get("status"), "colmap_registered": c.get("registered"),
         "colmap_rot_err_median_deg": _r(c.get("rot_err_median_deg"), 3), "colmap_wall_s": c.get("wall_s"),
-        "time_ratio_vs_colmap": r.get("time_ratio_vs_colmap"),
+        "colmap_cpu_s": c.get("cpu_s"), "time_ratio_vs_colmap": r.get("time_ratio_vs_colmap"),
+        "cpu_ratio_vs_colmap": r.get("cpu_ratio_vs_colmap"),
     }
 
 
@@ -385,6 +393,7 @@ if __name__ == "__main__":
 
     quick = "--quick" in sys.argv
     names = [a for a in sys.argv[2:] if not a.startswith("--")]
-    res = run_sfm_bench(Path(sys.argv[1]), quick=quick, datasets=names or None)
+    colmap_flag = True if "--colmap" in sys.argv else (False if "--no-colmap" in sys.argv else None)
+    res = run_sfm_bench(Path(sys.argv[1]), quick=quick, colmap=colmap_flag, datasets=names or None)
     for r in res["rows"]:
         print(json.dumps(_flat(r)))

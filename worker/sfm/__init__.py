@@ -29,7 +29,8 @@ from worker.scene import Scene
 class SfmConfig:
     feature_max_size: int = 1600  # long side (px) features are extracted at (0: the working copy's size)
     max_features: int = 4096  # matching cost grows with its square; 4096 suffices on every shared set
-    first_octave: str = "auto"  # "auto": -1 (upsampled, more small features) below 1000 px long side, else 0
+    first_octave: str = "auto"  # "auto": -1 (upsampled: the many small features GLOMAP's tracks need; with
+    # 0, lund's ~2000 keypoints per image gave no reconstruction) up to 1600 px long side, else 0
     peak_threshold: float = 0.0066667  # SIFT contrast threshold (COLMAP's default 0.02/3)
     low_texture: str = "no"  # "yes": extract on contrast-equalised (CLAHE) copies with a 4x lower SIFT
     # threshold; "auto": when pre-flight finds the set textureless (median FAST corners < 300). Not the
@@ -199,7 +200,8 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
     opts.sift.max_num_features = config.max_features
     opts.sift.peak_threshold = config.peak_threshold / (4.0 if low else 1.0)
     work_side = min(long_side, opts.max_image_size) if opts.max_image_size > 0 else long_side
-    opts.sift.first_octave = (-1 if work_side < 1000 else 0) if config.first_octave == "auto" else int(config.first_octave)
+    opts.sift.first_octave = (-1 if work_side <= 1600 else 0) if config.first_octave == "auto" \
+        else int(config.first_octave)
     info["first_octave"] = opts.sift.first_octave
     info["peak_threshold"] = opts.sift.peak_threshold
     done = 0
