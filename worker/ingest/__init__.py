@@ -143,7 +143,8 @@ def ingest(input_path: Path, work_dir: Path, config: IngestConfig, ctx: StageCon
         return _finish(ingest_known_poses(Path(config.poses), input_path, work_dir, config, ctx), ctx)
 
     if input_path.is_file():
-        head = input_path.read_bytes()[:64]
+        with open(input_path, "rb") as f:
+            head = f.read(64)
         if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
             from worker.ingest.archive import extract_zip
 
@@ -264,7 +265,7 @@ def unique_name(rel: str, used: set[str]) -> str:
         k += 1
         stem = f"{base}_{k}"
     used.add(stem.lower())
-    return stem + Path(name).suffix if k == 1 else stem + Path(name).suffix
+    return stem + Path(name).suffix
 
 
 def make_working_copy(src: Path, rel: str, img_dir: Path, mask_dir: Path, config: IngestConfig,
