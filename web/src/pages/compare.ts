@@ -1,26 +1,11 @@
-import { api, ok, type Job } from "../api/client";
+import { api, ok } from "../api/client";
 import { scatterChart, type XY } from "../lib/chart";
 import { h } from "../lib/dom";
-import { MODEL_BYTES_KEYS, PSNR_KEYS, TRAIN_SECONDS_KEYS, formatBytes, formatDuration, pickNumber } from "../lib/format";
+import { comparePoints, type ComparePoint } from "../lib/compare";
+import { formatBytes, formatDuration } from "../lib/format";
 import { go } from "../main";
 
 const COLORS: Record<string, string> = { gaussians: "#1f6feb", nerf: "#d4631f", sfm: "#6e7781" };
-
-export interface ComparePoint {
-  job: Job;
-  psnr: number;
-  seconds: number | null;
-  bytes: number | null;
-}
-
-export function comparePoints(jobs: Job[]): ComparePoint[] {
-  return jobs.flatMap((job) => {
-    const m = (job.metrics ?? {}) as Record<string, unknown>;
-    const psnr = pickNumber(m, PSNR_KEYS);
-    if (psnr === null) return [];
-    return [{ job, psnr, seconds: pickNumber(m, TRAIN_SECONDS_KEYS), bytes: pickNumber(m, MODEL_BYTES_KEYS) }];
-  });
-}
 
 export async function comparePage(root: HTMLElement, [sceneId]: string[]): Promise<void> {
   const scenes = await ok(api.GET("/api/v1/scenes", { params: { query: { limit: 500 } } }));
