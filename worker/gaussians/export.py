@@ -78,7 +78,7 @@ def write_ply(path: Path, g: dict[str, np.ndarray]) -> int:
             shN.transpose(0, 2, 1).reshape(n, 3 * k), g["opacities"].reshape(n, 1), g["scales"], g["quats"]]
     data = np.ascontiguousarray(np.concatenate(cols, axis=1).astype("<f4"))
     names = ply_properties(k)
-    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
     header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from worker.context import StageContext, free_cores, write_json
-from worker.errors import PipelineError, Warning_
+from worker.errors import Canceled, PipelineError, Warning_
 from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
 from worker.gaussians.backends import CamT, l1_ssim_loss, pick_backend, render
@@ -188,15 +188,29 @@ class Views:
         self.base = base_factor
         self.cache: dict[float, tuple[list[Camera], list[torch.Tensor]]] = {}
 
+    def preload(self, scales: list[float]) -> None:
+        """Decode every image once and resize it (area averaging) to every level of the schedule."""
+        import cv2
+
+        full = [load_image(c, self.background) for c in self.cams]
+        for scale in scales:
+            f = self.base * scale
+            if f in self.cache:
+                continue
+            cams = [c.scaled(f) if f != 1.0 else c for c in self.cams]
+            imgs = []
+            for im, c in zip(full, cams, strict=True):
+                if (im.shape[1], im.shape[0]) != (c.width, c.height):
+                    im = cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
+                imgs.append(torch.from_numpy(np.ascontiguousarray(im, dtype=np.float32)))
+            self.cache[f] = (cams, imgs)
+
     def level(self, scale: float) -> tuple[list[Camera], list[torch.Tensor]]:
         f = self.base * scale
         if f not in self.cache:
             cams = [c.scaled(f) if f != 1.0 else c for c in self.cams]
             imgs = [torch.from_numpy(load_image(c0, self.background, (c.width, c.height)))
                     for c0, c in zip(self.cams, cams, strict=True)]
-            # keep at most two levels in memory
-            if len(self.cache) >= 2:
-                self.cache.pop(min(self.cache))
             self.cache[f] = (cams, imgs)
         return self.cache[f]
 
@@ -437,8 +451,8 @@ class Trainer:
 
     # -- the loop
     def run(self) -> dict[str, Any]:
-        cfg, ctx = self.cfg, self.ctx
-        threads = ctx.threads if ctx.threads and ctx.threads > 1 else free_cores()
+        ctx = self.ctx
+        threads = ctx.threads if ctx.threads and ctx.threads >= 1 else free_cores()
         prev_threads = torch.get_num_threads()
         if self.backend == "cpu":
             from worker.gaussians import _ext
@@ -453,6 +467,11 @@ class Trainer:
         self.threads = threads
         try:
             return self._run()
+        except Canceled:
+            # keep what was learned: the job can be resumed or viewed from this checkpoint
+            if hasattr(self, "params"):
+                self.checkpoint()
+            raise
         finally:
             torch.set_num_threads(prev_threads)
 
@@ -463,6 +482,8 @@ class Trainer:
             self.load(torch.load(ckpt, weights_only=False))
         else:
             self.fresh()
+        with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)
+            self.views.preload(sorted({self.res_scale(f0) for f0, _ in cfg.res_schedule} | {self.res_scale(0.0)}))
         stopped = "budget"
         eval_every = cfg.max_seconds / max(1, cfg.eval_points)
         next_eval = (math.floor(self.elapsed / eval_every) + 1) * eval_every if self.curve else 0.0
@@ -580,7 +601,8 @@ class Trainer:
             raise PipelineError("EXPORT_FAILED", f"export failed: {e}") from e
         prof = dict(self.timer.total)
         steps = max(1, self.steps_here)
-        per_step = {k: v / steps * 1000 for k, v in prof.items() if k not in ("compile", "eval", "checkpoint")}
+        per_step = {k: v / steps * 1000 for k, v in prof.items()
+                    if k not in ("compile", "eval", "checkpoint", "load_images")}
         metrics: dict[str, Any] = {
             "method": "gaussians", "preset": cfg.preset, "device": self.backend,
             "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views", 0), "views": ev["views"],

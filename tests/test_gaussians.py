@@ -1,0 +1,315 @@
+"""Gaussian splatting: native CPU backend vs the pure-torch reference (images and gradients), a short train on
+a tiny lego subset, the exports' byte layouts, exact resume, failure codes, and cuda dispatch.
+
+Behaviour only, never timings. The native extension is compiled once and cached (~/.cache/photofield)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from worker.context import StageContext
+from worker.errors import Canceled, PipelineError
+from worker.gaussians import OPTIONS, PRESETS, GaussiansConfig, make_config, open_renderer, train
+from worker.gaussians import backends as B
+from worker.gaussians import export as X
+
+RTOL = 1e-4
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / (b.abs().max() + 1e-12))
+
+
+def _cam(W=45, H=37, ang=0.3) -> B.CamT:
+    vm = np.eye(4)
+    vm[:3, :3] = [[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]]
+    vm[2, 3] = 3.0
+    return B.CamT(torch.tensor(vm, dtype=torch.float32), 40.0, 42.0, W / 2 + 1, H / 2 - 1, W, H)
+
+
+def _params(n=80, seed=0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"means": torch.randn(n, 3, generator=g) * 0.6, "quats": torch.randn(n, 4, generator=g),
+            "scales": torch.log(torch.rand(n, 3, generator=g) * 0.2 + 0.02),
+            "opacities": torch.randn(n, generator=g) * 1.5, "sh0": torch.randn(n, 1, 3, generator=g) * 0.5,
+            "shN": torch.randn(n, 15, 3, generator=g) * 0.2}
+
+
+@pytest.fixture(scope="module")
+def ext():
+    from worker.gaussians import _ext
+
+    return _ext.load()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rasterizer_parity_image_and_gradients(ext, seed):
+    cam = _cam()
+    p = _params(60, seed)
+    opac = torch.sigmoid(p["opacities"])
+    m2, cn, d, ex = B.project(p["means"], p["quats"], torch.exp(p["scales"]), opac, cam)
+    colors = torch.rand(60, 3, generator=torch.Generator().manual_seed(seed))
+    gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(7))
+    out = {}
+    for backend in ("cpu", "torch"):
+        ins = [t.detach().clone().requires_grad_(True) for t in (m2, cn, colors, opac)]
+        bg = torch.tensor([1.0, 0.5, 0.2], requires_grad=True)
+        img = B.rasterize(*ins[:3], ins[3], d.detach(), ex, bg, cam.width, cam.height, backend)
+        (img * gimg).sum().backward()
+        out[backend] = (img.detach(), [t.grad for t in ins] + [bg.grad])
+    assert (ex[:, 0] > 0).sum() > 20  # the scene is not empty
+    assert torch.allclose(out["cpu"][0], out["torch"][0], atol=1e-5)
+    for a, b in zip(out["cpu"][1], out["torch"][1], strict=True):
+        assert _rel(a, b) < RTOL
+
+
+@pytest.mark.parametrize("deg", [0, 1, 3])
+def test_fused_render_parity_all_parameter_gradients(ext, deg):
+    cam = _cam()
+    P = _params(80, 3)
+    gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(1))
+    res = {}
+    for backend in ("cpu", "torch"):
+        ps = {k: v.clone().requires_grad_(True) for k, v in P.items()}
+        bg = torch.tensor([1.0, 0.5, 0.2], requires_grad=True)
+        img, info = B.render(ps, cam, backend, bg, deg)
+        (img * gimg).sum().backward()
+        grads = {k: (v.grad if v.grad is not None else torch.zeros_like(v)) for k, v in ps.items()}
+        res[backend] = (img.detach(), grads, bg.grad, info["visible"])
+    a, b = res["cpu"], res["torch"]
+    assert torch.equal(a[3], b[3])
+    assert torch.allclose(a[0], b[0], atol=1e-5)
+    assert _rel(a[2], b[2]) < RTOL
+    for k in P:
+        assert _rel(a[1][k], b[1][k]) < RTOL, k
+
+
+def test_loss_parity(ext):
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(37, 45, 3, generator=g)
+    b = (a + 0.1 * torch.randn(37, 45, 3, generator=g)).clamp(0, 1)
+    out = {}
+    for backend in ("cpu", "torch"):
+        x = a.clone().requires_grad_(True)
+        loss = B.l1_ssim_loss(x, b, 0.2, backend)
+        loss.backward()
+        out[backend] = (loss.item(), x.grad)
+    assert out["cpu"][0] == pytest.approx(out["torch"][0], rel=1e-5)
+    assert _rel(out["cpu"][1], out["torch"][1]) < RTOL
+
+
+def test_adam_kernel_matches_reference(ext):
+    g = torch.Generator().manual_seed(0)
+    p0 = torch.randn(1000, generator=g)
+    grads = [torch.randn(1000, generator=g) for _ in range(3)]
+    p, m, v = p0.clone(), torch.zeros(1000), torch.zeros(1000)
+    ref = p0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([ref], lr=0.01, eps=1e-15)
+    for t, gr in enumerate(grads, 1):
+        ext.adam_step(p, gr, m, v, 0.01, 0.9, 0.999, 1e-15, t)
+        ref.grad = gr.clone()
+        opt.step()
+    assert _rel(p - p0, ref.detach() - p0) < 1e-4
+
+
+def test_options_and_presets_surface():
+    assert set(PRESETS) == {"preview", "balanced", "quality", "auto"}
+    assert all(isinstance(c, GaussiansConfig) for c in PRESETS.values())
+    assert PRESETS["preview"].max_seconds < PRESETS["balanced"].max_seconds < PRESETS["quality"].max_seconds
+    assert PRESETS["auto"].early_stop
+    names = {o["name"] for o in OPTIONS}
+    assert {"preset", "max_seconds", "max_gaussians", "sh_degree", "background", "downscale", "resolution", "seed",
+            "device"} <= names
+    for o in OPTIONS:
+        assert set(o) == {"name", "type", "default", "min", "max", "choices", "help"}
+    cfg = make_config("preview", {"max_seconds": 12, "sh_degree": 0, "unknown": 1})
+    assert cfg.max_seconds == 12.0 and cfg.sh_degree == 0 and cfg.preset == "preview"
+    with pytest.raises(ValueError):
+        make_config("nope", {})
+
+
+# ------------------------------------------------------------------------------------------ training
+
+FAST = {"max_seconds": 1e6, "eval_points": 3, "eval_views": 2, "max_gaussians": 3000, "init_random": 1500,
+        "densify_every": 20, "densify_from_step": 20, "checkpoint_seconds": 1e6}
+
+
+def _tiny_lego(datasets: Path, n_train=10, n_test=3, factor=0.125):
+    from worker.scene import Scene, load_transforms
+
+    full = load_transforms(datasets / "nerf_synthetic_lego")
+    cams = [c.scaled(factor) for c in full.train[:: len(full.train) // n_train][:n_train]]
+    cams += [c.scaled(factor) for c in full.test[:: len(full.test) // n_test][:n_test]]
+    return Scene(cameras=cams, to_input=full.to_input, background=full.background, radius=full.radius,
+                 source=full.source)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, datasets, ext):
+    out = tmp_path_factory.mktemp("gs_train")
+    scene = _tiny_lego(datasets)
+    events = []
+    ctx = StageContext(out_dir=out, threads=2, resume=False, on_event=lambda k, d: events.append((k, d)))
+    m = train(scene, out, "preview", {**FAST, "max_steps": 250}, ctx)
+    return out, scene, m, events
+
+
+def test_short_train_improves_and_writes_outputs(trained):
+    out, scene, m, events = trained
+    assert m["steps"] == 250 and m["stopped_because"] == "max_steps"
+    assert m["curve"][-1]["psnr"] > m["curve"][0]["psnr"] + 3
+    assert m["psnr"] > 14
+    saved = json.loads((out / "eval" / "metrics.json").read_text())
+    for k in ("psnr", "ssim", "views", "train_seconds", "peak_rss_bytes", "model_bytes", "n_gaussians", "curve",
+              "stopped_because", "preset", "device"):
+        assert k in saved, k
+    assert saved["device"] == "cpu" and saved["preset"] == "preview"
+    assert len(saved["views"]) == len(scene.test)
+    assert all({"t", "step", "psnr"} <= set(c) for c in saved["curve"])
+    for c in scene.test:
+        assert (out / "eval" / "renders" / (Path(c.name).stem + ".png")).exists()
+    for f in ("splat.ply", "scene.splat", "cameras.json"):
+        assert (out / "exports" / f).stat().st_size > 0
+    assert (out / "model" / "ckpt.pt").exists()
+    assert any(k == "progress" and "n_gaussians" in d["metrics"] for k, d in events)
+    assert 0 < m["n_gaussians"] <= FAST["max_gaussians"]
+    assert m["profile_ms_per_step"]["raster_bwd_kernel"] > 0
+
+
+def test_exports_parse_in_input_frame(trained):
+    out, scene, m, _ = trained
+    ck = torch.load(out / "model" / "ckpt.pt", weights_only=False)["params"]
+    n = m["n_gaussians"]
+    ply = X.read_ply(out / "exports" / "splat.ply")
+    k = ck["shN"].shape[1]
+    assert list(ply) == X.ply_properties(k)
+    assert len(ply["x"]) == n
+    assert m["model_bytes"] == (out / "exports" / "splat.ply").stat().st_size
+    s = np.cbrt(np.linalg.det(scene.to_input[:3, :3]))
+    means_in = ck["means"].numpy() @ scene.to_input[:3, :3].T + scene.to_input[:3, 3]
+    xyz = np.stack([ply["x"], ply["y"], ply["z"]], 1)
+    assert np.allclose(xyz, means_in, atol=1e-4 * max(1.0, np.abs(means_in).max()))
+    assert np.allclose(ply["scale_0"], ck["scales"][:, 0].numpy() + np.log(s), atol=1e-5)
+    assert np.allclose(ply["opacity"], ck["opacities"].numpy(), atol=1e-6)
+    assert np.allclose(ply["f_dc_1"], ck["sh0"][:, 0, 1].numpy(), atol=1e-6)
+    assert np.allclose(ply[f"f_rest_{k}"], ck["shN"][:, 0, 1].numpy(), atol=1e-6)  # channel-major f_rest
+    # scene.splat: 32-byte rows sorted by size × opacity
+    raw = (out / "exports" / "scene.splat").read_bytes()
+    assert len(raw) == 32 * n
+    sp = X.read_splat(out / "exports" / "scene.splat")
+    imp = np.exp(ply["scale_0"] + ply["scale_1"] + ply["scale_2"]) / (1 + np.exp(-ply["opacity"]))
+    order = np.argsort(-imp, kind="stable")
+    assert np.allclose(sp["means"], xyz[order], atol=1e-6)
+    assert np.allclose(sp["scales"], np.exp(np.stack([ply[f"scale_{i}"] for i in range(3)], 1))[order], rtol=1e-5)
+    assert np.abs(np.linalg.norm(sp["quats"], axis=1) - 1).max() < 0.05
+    cams = json.loads((out / "exports" / "cameras.json").read_text())["cameras"]
+    c0 = next(c for c in cams if c["name"] == scene.cameras[0].name)
+    exp = scene.to_input @ np.asarray(scene.cameras[0].c2w)
+    assert np.allclose(np.asarray(c0["c2w"])[:3, 3], exp[:3, 3], atol=1e-6)
+    # trimesh reads the same vertex count
+    import trimesh
+
+    pc = trimesh.load(out / "exports" / "splat.ply", process=False)
+    assert len(pc.vertices) == n
+
+
+def test_renderer_reads_latest_checkpoint(trained):
+    out, scene, m, _ = trained
+    r = open_renderer(out, "cpu")
+    img = r.render(scene.test[0])
+    assert img.shape == (scene.test[0].height, scene.test[0].width, 3) and img.dtype == np.float32
+    assert 0 <= img.min() and img.max() <= 1
+    small = r.render(scene.test[0], 32, 24)
+    assert small.shape == (24, 32, 3)
+    assert r.n_gaussians == m["n_gaussians"]
+
+
+class _CancelAfter(StageContext):
+    def __init__(self, *a, after: int, **kw):
+        super().__init__(*a, **kw)
+        self.calls, self.after = 0, after
+
+    def check_cancel(self) -> None:
+        self.calls += 1
+        if self.calls > self.after:
+            raise Canceled()
+
+
+def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
+    scene = _tiny_lego(datasets, n_train=6, n_test=2)
+    opts = {**FAST, "max_steps": 80, "eval_points": 2}
+    ref = tmp_path / "ref"
+    train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
+    run = tmp_path / "run"
+    with pytest.raises(Canceled):
+        train(scene, run, "preview", opts, _CancelAfter(out_dir=run, threads=1, resume=True, after=50))
+    st = torch.load(run / "model" / "ckpt.pt", weights_only=False)
+    assert 0 < st["step"] < 80
+    m = train(scene, run, "preview", opts, StageContext(out_dir=run, threads=1, resume=True))
+    assert m["resumed_from_step"] == st["step"] and m["steps"] == 80
+    a = torch.load(ref / "model" / "ckpt.pt", weights_only=False)["params"]
+    b = torch.load(run / "model" / "ckpt.pt", weights_only=False)["params"]
+    for k in a:
+        assert a[k].shape == b[k].shape and torch.allclose(a[k], b[k], atol=1e-6), k
+
+
+def test_nan_loss_raises_training_diverged(tmp_path, datasets, ext):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1)
+    tr = Trainer(scene, tmp_path, make_config("preview", FAST), StageContext(out_dir=tmp_path))
+    tr.fresh()
+    with torch.no_grad():
+        tr.params["sh0"][:] = float("nan")
+    with pytest.raises(PipelineError) as e:
+        tr.train_step(0.0)
+    assert e.value.code == "TRAINING_DIVERGED"
+
+
+def test_all_pruned_raises_model_collapsed(tmp_path, datasets, ext):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1)
+    tr = Trainer(scene, tmp_path, make_config("preview", FAST), StageContext(out_dir=tmp_path))
+    tr.fresh()
+    with torch.no_grad():
+        tr.params["opacities"][:] = -20.0
+    with pytest.raises(PipelineError) as e:
+        tr.densify(0.1)
+    assert e.value.code == "MODEL_COLLAPSED"
+
+
+# ------------------------------------------------------------------------------------------ cuda dispatch
+
+def test_cuda_backend_dispatch(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert B.pick_backend("auto") == "cuda"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert B.pick_backend("auto") == "cpu"
+    assert B.pick_backend("torch") == "torch"
+
+    calls = {}
+
+    def rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kw):
+        calls.update(n=means.shape[0], sh=colors.shape, K=Ks, w=width, h=height, **kw)
+        return (torch.zeros(1, height, width, 3), torch.zeros(1, height, width, 1),
+                {"means2d": torch.zeros(1, means.shape[0], 2), "radii": torch.ones(1, means.shape[0])})
+
+    monkeypatch.setitem(sys.modules, "gsplat", types.SimpleNamespace(rasterization=rasterization))
+    cam = _cam(20, 10)
+    img, info = B.render(_params(5), cam, "cuda", torch.ones(3), 3)
+    assert img.shape == (10, 20, 3) and calls["n"] == 5 and calls["sh_degree"] == 3
+    assert calls["sh"] == (5, 16, 3) and calls["w"] == 20 and float(calls["K"][0, 0, 0]) == 40.0
+    assert info["visible"].shape == (5,)
+
+    monkeypatch.setitem(sys.modules, "gsplat", None)  # import gsplat -> ImportError
+    with pytest.raises(RuntimeError, match="gsplat"):
+        B.render(_params(5), cam, "cuda", torch.ones(3), 0)
