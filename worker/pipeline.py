@@ -92,8 +92,14 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
             from worker.methods import get_method
 
             method = get_method(req.method)
+            options = dict(req.options)
+            factor = float(options.pop("downscale", 1.0) or 1.0)
+            if factor > 1.0:
+                # One place for every method: train and evaluate on cameras (and images) at 1/factor size.
+                scene.cameras = [c.scaled(1.0 / factor) for c in scene.cameras]
+                report["downscale"] = factor
             with stage("train"):
-                metrics = method.train(scene, out, req.preset, req.options, ctx)
+                metrics = method.train(scene, out, req.preset, options, ctx)
             report["metrics"] = {k: v for k, v in metrics.items() if k not in ("views", "curve")}
         report["status"] = "succeeded"
     except Canceled:

@@ -100,6 +100,8 @@ SFM_OPTIONS: list[dict[str, Any]] = [
     {"name": "eval_split", "type": "choice", "default": "auto", "choices": ["auto", "test", "every-8th", "none"],
      "help": "Held-out views for evaluation: the dataset's test split, every 8th image, or none."},
     {"name": "seed", "type": "int", "default": 0, "min": 0, "max": 2**31 - 1, "help": "Random seed."},
+    {"name": "downscale", "type": "float", "default": 1.0, "min": 1.0, "max": 16.0,
+     "help": "Train and evaluate at 1/N of the input resolution (training methods)."},
     {"name": "device", "type": "choice", "default": "auto", "choices": ["auto", "cpu", "cuda"],
      "help": "Where to train; auto picks a GPU when the worker has one."},
 ]
