@@ -63,19 +63,25 @@ class GaussiansConfig:
 
 
 PRESETS: dict[str, GaussiansConfig] = {
+    # ~1.5 min: flat-ish colour, L1 only, mostly at quarter and half resolution
     "preview": GaussiansConfig(
         preset="preview", max_seconds=80.0, budget_factor=3.0, min_budget=15_000, max_budget=40_000,
-        init_random=15_000, sh_degree=1, sh_up_fracs=(0.4,), res_schedule=((0.0, 0.25), (0.15, 0.5), (0.45, 1.0)),
-        densify_every=100, densify_until_frac=0.6, eval_points=6, checkpoint_seconds=30.0, ssim_weight=0.2,
-        min_psnr=18.0),
-    "balanced": GaussiansConfig(preset="balanced", max_seconds=540.0),
+        init_random=6_000, sh_degree=1, sh_up_fracs=(0.4,), res_schedule=((0.0, 0.25), (0.12, 0.5), (0.65, 1.0)),
+        densify_every=50, densify_from_step=50, densify_until_frac=0.6, eval_points=6, checkpoint_seconds=30.0,
+        ssim_weight=0.0, min_psnr=18.0),
+    # ~10 min
+    "balanced": GaussiansConfig(
+        preset="balanced", max_seconds=540.0, init_random=10_000, res_schedule=((0.0, 0.25), (0.06, 0.5), (0.3, 1.0)),
+        densify_every=100, densify_from_step=50, densify_until_frac=0.6, ssim_weight=0.2, ssim_from_frac=0.5),
     "quality": GaussiansConfig(
         preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
-        init_random=50_000, res_schedule=((0.0, 0.25), (0.05, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
-        eval_points=20, checkpoint_seconds=120.0),
+        init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
+        densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
+    # sizes the model from the scene and stops when held-out PSNR stops improving
     "auto": GaussiansConfig(
         preset="auto", max_seconds=1800.0, budget_factor=10.0, min_budget=20_000, max_budget=200_000,
-        early_stop=True, eval_points=30, densify_until_frac=0.35, checkpoint_seconds=120.0),
+        init_random=10_000, early_stop=True, eval_points=30, densify_until_frac=0.35, densify_from_step=50,
+        res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.3),
 }
 
 OPTIONS: list[dict[str, Any]] = [

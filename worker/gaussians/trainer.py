@@ -380,11 +380,16 @@ class Trainer:
         prune = opac < cfg.prune_opacity
         if self.step > 2 * cfg.densify_every * 5:
             prune |= scales > 0.1 * self.extent
-        # budgeted growth: the allowed count rises linearly to the budget at densify_until_frac
-        target = int(self.budget * min(1.0, 0.25 + 0.75 * f / max(cfg.densify_until_frac, 1e-6)))
+        # budgeted growth (Taming-3DGS style): the count follows a schedule that reaches the budget at
+        # densify_until_frac; the room is filled with the gaussians of the largest screen-space gradient
+        # (a resolution-independent rule, unlike a fixed threshold), above a floor of grad_threshold/10.
+        ramp = min(1.0, f / max(cfg.densify_until_frac, 1e-6))
+        target = int(self.budget * min(1.0, 0.15 + 0.85 * math.sqrt(ramp)))
         room = max(0, target - (n - int(prune.sum())))
-        cand = (avg >= cfg.grad_threshold) & ~prune
+        cand = (avg >= cfg.grad_threshold * 0.1) & ~prune & (self.grad_cnt > 0)
         idx = torch.nonzero(cand).squeeze(1)
+        # at most doubling per round
+        room = min(room, max(0, n - int(prune.sum())))
         if len(idx) > room:
             top = torch.topk(avg[idx], room).indices if room > 0 else idx[:0]
             idx = idx[top]
