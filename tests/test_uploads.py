@@ -112,3 +112,17 @@ def test_non_multipart_is_422(client, auth, scene):
     r = client.post(f"/api/v1/scenes/{scene['id']}/images", content=b"xx", headers={**auth,
                                                                                     "content-type": "image/jpeg"})
     assert r.status_code == 422 and r.json()["code"] == "UPLOAD_INVALID"
+
+
+def test_abandoned_chunked_uploads_are_swept(client, auth, scene, settings):
+    from worker.runtime.worker import Worker
+
+    up = client.post(f"/api/v1/scenes/{scene['id']}/uploads", json={"name": "x.jpg", "size": 200000,
+                                                                    "part_size": 65536}, headers=auth).json()
+    client.put(f"/api/v1/uploads/{up['id']}/parts/0", content=b"\0" * 65536, headers=auth)
+    folder = settings.data_dir / "uploads" / up["id"]
+    assert any(folder.iterdir())
+    settings.upload_ttl_seconds = 0
+    Worker(settings).reap()
+    assert not folder.exists()
+    assert client.get(f"/api/v1/uploads/{up['id']}", headers=auth).status_code == 404

@@ -40,6 +40,7 @@ class Settings(BaseSettings):
     heartbeat_seconds: float = 3.0
     reaper_seconds: float = 5.0
     max_attempts: int = 3
+    upload_ttl_seconds: float = 24 * 3600.0  # abandoned chunked uploads are deleted after this
     cancel_grace_seconds: float = 5.0  # cooperative stop, then SIGTERM, then SIGKILL after as long again
     job_memory_bytes: int | None = None  # address-space budget of a job's process (None: 80% of RAM)
     cors_origins: list[str] = Field(default_factory=list)  # CORS off by default

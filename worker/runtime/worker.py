@@ -24,7 +24,7 @@ from worker.runtime import jobs, queue
 from worker.runtime.procs import die_with_parent
 from worker.settings import Settings
 from worker.storage import Storage
-from worker.store import Artifact, Database, Job, WorkerRow, utcnow
+from worker.store import Artifact, Database, Job, Upload, WorkerRow, utcnow
 
 log = logging.getLogger("photofield.worker")
 
@@ -101,8 +101,20 @@ class Worker:
         try:
             for job_id, pool in jobs.reap(self.db, self.settings.max_attempts):
                 queue.enqueue(self.settings.queue, pool, job_id)
+            self._sweep_uploads()
         except Exception:
             log.exception("reaper failed")
+
+    def _sweep_uploads(self) -> None:
+        """Chunked uploads abandoned for longer than upload_ttl_seconds: their parts are deleted."""
+        from datetime import timedelta
+
+        cutoff = utcnow() - timedelta(seconds=self.settings.upload_ttl_seconds)
+        with self.db.session() as s:
+            stale = s.scalars(select(Upload).where(Upload.state == "open", Upload.created_at < cutoff)).all()
+            for u in stale:
+                self.storage.remove_tree(self.storage.upload_dir(u.id))
+                s.delete(u)
 
     def _register(self) -> None:
         with self.db.session() as s:
