@@ -41,6 +41,21 @@ export function authHeaders(): Record<string, string> {
   return t ? { Authorization: `Bearer ${t}` } : {};
 }
 
+/** The problem's detail (or title), with the messages of its `errors` (e.g. which option was invalid). */
+export function problemMessage(p?: Partial<Problem>): string {
+  if (!p) return "";
+  const base = p.detail || p.title || "";
+  const details = (p.errors ?? [])
+    .map((e) => {
+      const o = e as { loc?: unknown[]; msg?: string; message?: string };
+      const where = Array.isArray(o.loc) ? o.loc.filter((x) => x !== "body").join(".") : "";
+      const msg = o.msg ?? o.message ?? "";
+      return where && msg ? `${where}: ${msg}` : msg || where;
+    })
+    .filter(Boolean);
+  return details.length ? `${base} ${details.join("; ")}` : base;
+}
+
 /** An RFC 9457 problem raised as an exception. */
 export class ApiError extends Error {
   status: number;
@@ -48,7 +63,7 @@ export class ApiError extends Error {
   hint?: string;
   problem?: Partial<Problem>;
   constructor(status: number, problem?: Partial<Problem>, fallback?: string) {
-    super(problem?.detail || problem?.title || fallback || `HTTP ${status}`);
+    super(problemMessage(problem) || fallback || `HTTP ${status}`);
     this.status = status;
     this.code = problem?.code ?? `HTTP_${status}`;
     this.hint = problem?.hint;

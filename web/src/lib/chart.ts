@@ -5,6 +5,7 @@ export interface XY {
   x: number;
   y: number;
   label?: string;
+  short?: string; // drawn next to the point when there are few
   color?: string;
   href?: string;
 }
@@ -87,7 +88,9 @@ export function lineChart(pts: XY[], o: ChartOpts): SVGElement {
 
 export function scatterChart(pts: XY[], o: ChartOpts): SVGElement {
   const { svg, X, Y } = frame(pts.length ? pts : [{ x: 1, y: 0 }, { x: 10, y: 1 }], o);
+  const labelled = pts.length <= 12;
   for (const p of pts) {
+    if (labelled && p.short) svg.appendChild(s("text", { x: X(p.x) + 7, y: Y(p.y) - 6, class: "tick point-label" }, p.short));
     const c = s("circle", { cx: X(p.x), cy: Y(p.y), r: 5, class: "point", fill: p.color ?? "currentColor" });
     c.appendChild(s("title", {}, p.label ?? `${p.x}, ${p.y}`));
     if (p.href) {

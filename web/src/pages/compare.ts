@@ -22,7 +22,7 @@ export async function comparePage(root: HTMLElement, [sceneId]: string[]): Promi
   const jobs = await ok(api.GET("/api/v1/jobs", { params: { query: { scene_id: sceneId, limit: 500 } } }));
   const pts = comparePoints(jobs.items);
   const label = (p: ComparePoint) => `${p.job.method} · ${p.job.preset} (${p.job.id.slice(0, 8)}): ${p.psnr.toFixed(2)} dB`;
-  const toXY = (p: ComparePoint, x: number): XY => ({ x, y: p.psnr, label: label(p), color: COLORS[p.job.method] ?? "#8250df", href: `#/jobs/${p.job.id}` });
+  const toXY = (p: ComparePoint, x: number): XY => ({ x, y: p.psnr, label: label(p), short: `${p.job.method} ${p.job.preset}`, color: COLORS[p.job.method] ?? "#8250df", href: `#/jobs/${p.job.id}` });
   const speed = pts.filter((p) => p.seconds !== null).map((p) => toXY(p, p.seconds!));
   const size = pts.filter((p) => p.bytes !== null && p.bytes > 0).map((p) => toXY(p, p.bytes!));
   const methods = [...new Set(pts.map((p) => p.job.method))];
