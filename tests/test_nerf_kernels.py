@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from worker.nerf import kernels
-from worker.nerf.field import level_layout
+from worker.nerf.field import level_layout, sh_encode
 
 ext = kernels.native()
 pytestmark = pytest.mark.skipif(ext is None, reason=f"native kernels unavailable: {kernels._FAILED}")
@@ -93,11 +93,12 @@ def test_fused_mlp_matches_torch(E, H, G, layers):
     torch.manual_seed(0)
     N = 1000  # not a multiple of the block size
     enc = (torch.randn(N, E) * 0.5).requires_grad_()
-    sh = torch.randn(N, 16)
+    dirs = torch.nn.functional.normalize(torch.randn(N, 3), dim=1)
+    sh = sh_encode(dirs)
     shapes = [(H, E), (G, H), (H, G + 16)] + [(H, H)] * (layers - 1) + [(3, H)]
     ws = [(torch.randn(o, i) / i**0.5).requires_grad_() for o, i in shapes]
     sa, ra = kernels.mlp_torch(enc, sh, ws)
-    sb, rb = kernels.mlp_native(enc, sh, ws)
+    sb, rb = kernels.mlp_native(enc, dirs, ws)
     assert torch.allclose(sa, sb, rtol=1e-4, atol=1e-5) and torch.allclose(ra, rb, atol=1e-5)
     gs, gr = torch.randn_like(sa), torch.randn_like(ra)
     ga = torch.autograd.grad((sa * gs).sum() + (ra * gr).sum(), [enc, *ws])

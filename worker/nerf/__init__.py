@@ -70,10 +70,10 @@ class NerfConfig:
 
 PRESETS: dict[str, NerfConfig] = {
     "preview": NerfConfig(preset="preview", max_seconds=100.0, log2_hashmap_size=17, resolution_factor=1.0,
-                          occupancy_resolution=64, steps_per_diagonal=512, samples_per_step=1 << 16,
+                          occupancy_resolution=64, steps_per_diagonal=512, samples_per_step=1 << 15, color_layers=1,
                           eval_every_seconds=25.0, mesh_resolution=192, mesh_faces=100_000, min_psnr=20.0),
     "balanced": NerfConfig(preset="balanced", max_seconds=570.0, log2_hashmap_size=19, resolution_factor=2.0,
-                           occupancy_resolution=128, samples_per_step=1 << 17, eval_every_seconds=60.0,
+                           occupancy_resolution=128, samples_per_step=1 << 16, eval_every_seconds=60.0,
                            min_psnr=24.0),
     "quality": NerfConfig(preset="quality", max_seconds=1800.0, log2_hashmap_size=19, resolution_factor=2.0,
                           occupancy_resolution=128, samples_per_step=1 << 18, eval_every_seconds=120.0,

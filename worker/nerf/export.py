@@ -103,7 +103,9 @@ def _render_check(model, scene: Scene, sess) -> dict[str, Any]:
     t0 = time.perf_counter()
     a = render_image(ort_field, cam, model.grid, model.dt, model.bg)
     t_ort = time.perf_counter() - t0
-    b = model.render(cam)
+    field = model.field
+    with torch.no_grad():  # the torch graph with the same sampler (no colour skipping)
+        b = render_image(lambda x, d: field(x, d), cam, model.grid, model.dt, model.bg)
     gt = torch.from_numpy(load_image(cam, scene.background, (cam.width, cam.height)))
     pa, pb = psnr(torch.from_numpy(a), gt), psnr(torch.from_numpy(b), gt)
     return {"render_view": cam.name, "render_psnr_ort": pa, "render_psnr_torch": pb,

@@ -98,9 +98,24 @@ class NerfField(nn.Module):
 
     def forward(self, x01: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self._native(x01):
-            return kernels.mlp_native(self.encode(x01), sh_encode(dirs), self.weights())
+            return kernels.mlp_native(self.encode(x01), dirs, self.weights())
         sigma, h = self.density(x01)
         rgb = torch.sigmoid(self.color_net(torch.cat([h, sh_encode(dirs)], 1)))
+        return sigma, rgb
+
+    @torch.no_grad()
+    def infer(self, x01: torch.Tensor, dirs: torch.Tensor, dt: float, bg: torch.Tensor | None = None,
+              min_alpha: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference: density everywhere, colour only where a sample's alpha is at least min_alpha (the
+        rest get the background colour; their weight is below min_alpha each)."""
+        if not self._native(x01):
+            return self(x01, dirs)
+        enc = self.encode(x01)
+        sigma = kernels.mlp_density_native(enc, self.sigma_net[0].weight, self.sigma_net[2].weight)
+        keep = torch.nonzero(sigma * dt >= min_alpha).squeeze(1)
+        rgb = (bg if bg is not None else torch.zeros(3)).to(x01).expand(x01.shape[0], 3).clone()
+        if keep.numel():
+            rgb[keep] = kernels.mlp_native(enc[keep].contiguous(), dirs[keep].contiguous(), self.weights())[1]
         return sigma, rgb
 
     def n_params(self) -> int:

@@ -246,10 +246,11 @@ class _MLPFn(torch.autograd.Function):
         return (d_enc, None, *gw)
 
 
-def mlp_native(enc, sh, weights):
+def mlp_native(enc, dirs, weights):
+    """Fused MLPs; takes the unit directions [N,3] (SH encoding computed in the kernel)."""
     if not torch.is_grad_enabled():
-        return native(required=True).mlp_fwd(enc, sh, [w.detach() for w in weights])
-    return _MLPFn.apply(enc, sh, *weights)
+        return native(required=True).mlp_fwd(enc, dirs.contiguous(), [w.detach() for w in weights])
+    return _MLPFn.apply(enc, dirs.contiguous(), *weights)
 
 
 def mlp_density_native(enc, W1, W2):

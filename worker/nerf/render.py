@@ -126,8 +126,9 @@ def render_rays_infer(field: FieldFn, o, d, grid: OccupancyGrid, dt: float, bg: 
             p = oa[ray_idx] + ts[:, None] * dirs
             x01 = ((p + grid.bound) / (2 * grid.bound)).clamp(0, 1)
             sig, rgb = [], []
+            infer = getattr(field, "infer", None)
             for a, b in zip(x01.split(chunk), dirs.split(chunk), strict=True):
-                s_, c_ = field(a, b)
+                s_, c_ = infer(a, b, dt, bg) if infer is not None else field(a, b)
                 sig.append(s_)
                 rgb.append(c_)
             sig, rgb = torch.cat(sig).float().contiguous(), torch.cat(rgb).float().contiguous()

@@ -428,7 +428,30 @@ struct Act {
   Act(const Net& n) : a1(BLK * n.H), h(BLK * n.G), x2(BLK * (n.G + n.D)), b1(BLK * n.H), b2(BLK * n.H), o(BLK * 3) {}
 };
 
-inline void forward_block(const Net& n, const float* enc, const float* sh, int B, Act& A, float* sigma,
+// Real spherical harmonics of degree 4 (16 values), same constants as field.sh_encode.
+inline void sh16(const float* d, float* o) {
+  const float x = d[0], y = d[1], z = d[2];
+  const float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  o[0] = 0.28209479177387814f;
+  o[1] = -0.48860251190291987f * y;
+  o[2] = 0.48860251190291987f * z;
+  o[3] = -0.48860251190291987f * x;
+  o[4] = 1.0925484305920792f * xy;
+  o[5] = -1.0925484305920792f * yz;
+  o[6] = 0.94617469575755997f * zz - 0.31539156525251999f;
+  o[7] = -1.0925484305920792f * xz;
+  o[8] = 0.54627421529603959f * (xx - yy);
+  o[9] = 0.59004358992664352f * y * (-3.0f * xx + yy);
+  o[10] = 2.8906114426405538f * xy * z;
+  o[11] = 0.45704579946446572f * y * (1.0f - 5.0f * zz);
+  o[12] = 0.3731763325901154f * z * (5.0f * zz - 3.0f);
+  o[13] = 0.45704579946446572f * x * (1.0f - 5.0f * zz);
+  o[14] = 1.4453057213202769f * z * (xx - yy);
+  o[15] = 0.59004358992664352f * x * (-xx + 3.0f * yy);
+}
+
+// dirs: [B,3] unit directions (their SH encoding is computed here)
+inline void forward_block(const Net& n, const float* enc, const float* dirs, int B, Act& A, float* sigma,
                           float* rgb) {
   mm(enc, B, n.E, n.W1t, n.H, A.a1.data(), true);
   mm(A.a1.data(), B, n.H, n.W2t, n.G, A.h.data(), false);
@@ -437,7 +460,7 @@ inline void forward_block(const Net& n, const float* enc, const float* sh, int B
     const float h0 = A.h[b * n.G];
     sigma[b] = std::exp(std::min(std::max(h0, -15.f), 15.f));
     for (int g = 0; g < n.G; ++g) A.x2[b * X + g] = A.h[b * n.G + g];
-    for (int d = 0; d < n.D; ++d) A.x2[b * X + n.G + d] = sh[(int64_t)b * n.D + d];
+    sh16(dirs + (int64_t)b * 3, &A.x2[b * X + n.G]);
   }
   mm(A.x2.data(), B, X, n.C1t, n.H, A.b1.data(), true);
   const float* last = A.b1.data();
@@ -482,11 +505,12 @@ std::vector<torch::Tensor> transposed(const std::vector<torch::Tensor>& v) {
 
 // weights: [W1 (H,E), W2 (G,H), C1 (H,G+D), C2 (H,H), C3 (3,H)] -> sigma [N], rgb [N,3]
 std::vector<torch::Tensor> mlp_fwd(torch::Tensor enc, torch::Tensor sh, std::vector<torch::Tensor> weights) {
+  TORCH_CHECK(sh.size(1) == 3, "directions [N,3]");
   enc = enc.contiguous();
   sh = sh.contiguous();
   auto w = contig(weights);
   auto wt = transposed(weights);
-  const Net n = make_net(w, wt, sh.size(1));
+  const Net n = make_net(w, wt, 16);
   const int64_t N = enc.size(0);
   auto sigma = torch::empty({N}, enc.options());
   auto rgb = torch::empty({N, 3}, enc.options());
@@ -500,7 +524,7 @@ std::vector<torch::Tensor> mlp_fwd(torch::Tensor enc, torch::Tensor sh, std::vec
     for (int64_t blk = 0; blk < nb; ++blk) {
       const int64_t s0 = blk * BLK;
       const int B = (int)std::min<int64_t>(BLK, N - s0);
-      forward_block(n, pe + s0 * n.E, ps + s0 * n.D, B, A, osg + s0, orgb + s0 * 3);
+      forward_block(n, pe + s0 * n.E, ps + s0 * 3, B, A, osg + s0, orgb + s0 * 3);
     }
   }
   return {sigma, rgb};
@@ -535,13 +559,14 @@ torch::Tensor mlp_density(torch::Tensor enc, torch::Tensor W1, torch::Tensor W2)
 // -> [d_enc [N,E], dW1, dW2, dC1, dC2, dC3]
 std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vector<torch::Tensor> weights,
                                    torch::Tensor g_sigma, torch::Tensor g_rgb) {
+  TORCH_CHECK(sh.size(1) == 3, "directions [N,3]");
   enc = enc.contiguous();
   sh = sh.contiguous();
   g_sigma = g_sigma.contiguous();
   g_rgb = g_rgb.contiguous();
   auto w = contig(weights);
   auto wt = transposed(weights);
-  const Net n = make_net(w, wt, sh.size(1));
+  const Net n = make_net(w, wt, 16);
   const int64_t N = enc.size(0);
   const int X = n.G + n.D;
   const int nw = (int)w.size();
@@ -568,7 +593,7 @@ std::vector<torch::Tensor> mlp_bwd(torch::Tensor enc, torch::Tensor sh, std::vec
     for (int64_t blk = 0; blk < nb; ++blk) {
       const int64_t s0 = blk * BLK;
       const int B = (int)std::min<int64_t>(BLK, N - s0);
-      forward_block(n, pe + s0 * n.E, ps + s0 * n.D, B, A, sig.data(), rgb.data());
+      forward_block(n, pe + s0 * n.E, ps + s0 * 3, B, A, sig.data(), rgb.data());
       for (int i = 0; i < B * 3; ++i) dout[i] = gr[s0 * 3 + i] * rgb[i] * (1.f - rgb[i]);
       if (n.two) {
         mm_w(dout.data(), A.b2.data(), B, 3, n.H, lg[4].data());
