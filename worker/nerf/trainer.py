@@ -41,7 +41,7 @@ def footprint_resolution(scene: Scene, bound: float) -> int:
 class Model:
     """Field + occupancy grid + render settings; what checkpoints hold and renderers load."""
 
-    def __init__(self, cfg, bound: float, max_res: int, device: str, bg: tuple[float, float, float]):
+    def __init__(self, cfg, bound: float, max_res: int, device: str, bg: tuple[float, float, float] | None):
         self.cfg = cfg
         self.bound = bound
         self.max_res = max_res
@@ -50,17 +50,25 @@ class Model:
                                cfg.hidden, seed=cfg.seed, color_layers=cfg.color_layers).to(device)
         self.dt = 2 * math.sqrt(3) * bound / cfg.steps_per_diagonal
         self.grid = OccupancyGrid(cfg.occupancy_resolution, bound, 0.01 / self.dt, device)
-        self.bg = torch.tensor(bg, dtype=torch.float32, device=device)
+        # synthetic sets: a fixed background; real captures: a learned constant background colour
+        self.bg_logit = None if bg is not None else torch.nn.Parameter(torch.zeros(3, device=device))
+        self._bg = torch.tensor(bg if bg is not None else (0.5, 0.5, 0.5), dtype=torch.float32, device=device)
+
+    @property
+    def bg(self) -> torch.Tensor:
+        return torch.sigmoid(self.bg_logit) if self.bg_logit is not None else self._bg
 
     def density01(self, x01: torch.Tensor) -> torch.Tensor:
         return self.field.density_only(x01)
 
     def render(self, cam: Camera) -> np.ndarray:
         with torch.no_grad():
-            return render_image(self.field, cam, self.grid, self.dt, self.bg, self.device)
+            return render_image(self.field, cam, self.grid, self.dt, self.bg.detach(), self.device)
 
 
-def _bg(scene: Scene) -> tuple[float, float, float]:
+def _bg(scene: Scene) -> tuple[float, float, float] | None:
+    if scene.background is None:
+        return None
     return (0.0, 0.0, 0.0) if scene.background == "black" else (1.0, 1.0, 1.0)
 
 
@@ -72,7 +80,8 @@ def save_checkpoint(path: Path, model: Model, opt, state: dict[str, Any]) -> Non
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"config": dataclasses.asdict(model.cfg), "bound": model.bound, "max_res": model.max_res,
-                "bg": model.bg.tolist(), "field": model.field.state_dict(), "grid": model.grid.state_dict(),
+                "bg": model.bg.tolist(), "bg_logit": None if model.bg_logit is None else model.bg_logit.detach().cpu(),
+                "field": model.field.state_dict(), "grid": model.grid.state_dict(),
                 "optimizer": opt.state_dict() if opt is not None else None, "state": state}, tmp)
     os.replace(tmp, path)
 
@@ -136,7 +145,7 @@ def _heldout_psnr(model: Model, cams: list[Camera], background: str | None) -> f
     return float(np.mean(vals)) if vals else float("nan")
 
 
-_BUDGET_KEYS = {"max_seconds", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views", "export_onnx",
+_BUDGET_KEYS = {"max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views", "export_onnx",
                 "export_mesh", "onnx_render_check", "mesh_resolution", "mesh_faces", "mesh_threshold",
                 "mesh_obj", "min_psnr", "early_stop_patience", "preset"}
 
@@ -169,6 +178,8 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
     field = model.field
     table_params = [field.table]
     mlp_params = [p for n, p in field.named_parameters() if n != "table"]
+    if model.bg_logit is not None:
+        mlp_params.append(model.bg_logit)
     fused = device in ("cpu", "cuda")
     opt = torch.optim.Adam([{"params": table_params, "weight_decay": 0.0},
                             {"params": mlp_params, "weight_decay": 1e-6}],
@@ -183,6 +194,9 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
         if _resume_key(ck["config"]) == _resume_key(dataclasses.asdict(cfg)):
             field.load_state_dict(ck["field"])
             model.grid.load_state_dict(ck["grid"])
+            if model.bg_logit is not None and ck.get("bg_logit") is not None:
+                with torch.no_grad():
+                    model.bg_logit.copy_(ck["bg_logit"])
             opt.load_state_dict(ck["optimizer"])
             state = ck["state"]
             gen.set_state(state["rng"])
