@@ -54,6 +54,9 @@ def test_method_surface():
         assert set(o) == {"name", "type", "default", "min", "max", "choices", "help"}
     with pytest.raises(ValueError):
         nerf.make_config("balanced", {"log2_hashmap_size": 99})
+    cfg = nerf.make_config("balanced", {"max_seconds": "30", "export_mesh": "false"})
+    assert cfg.max_seconds == 30.0 and cfg.export_mesh is False
+    assert nerf.PRESETS["preview"].max_seconds <= 120 and nerf.PRESETS["balanced"].max_seconds <= 600
 
 
 def test_short_train_improves_psnr(trained):
