@@ -28,21 +28,42 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
   // input frame. cameras.json says which frame it is in (`frame`) and how to convert (`to_input`).
   let orbit: OrbitState = defaultOrbit(); // normalised frame, for server-rendered frames
   let orbitInput: OrbitState = defaultOrbit(); // input frame, for client-side splat/mesh views
-  const camArt = findArtifact(artifacts, "cameras", "cameras.json");
-  let camNote = "No cameras.json: starting from a default view.";
-  if (camArt) {
-    try {
-      const doc = (await (await getRaw(artifactUrl(id, camArt.name))).json()) as CamerasDoc;
-      if (doc.cameras?.length) {
-        const fr = camerasInFrames(doc);
-        orbit = orbitFromCameras(fr.normalised ?? doc.cameras);
-        orbitInput = orbitFromCameras(fr.input ?? doc.cameras);
-        camNote = `Starting at camera ${doc.cameras.find((c) => !c.split || c.split === "train")?.name ?? doc.cameras[0].name ?? 0} of ${doc.cameras.length}.`;
-        if (!fr.normalised) camNote += " (cameras.json is in the input frame without to_input: the streamed view may be off.)";
-      }
-    } catch (err) {
-      camNote = `cameras.json unreadable (${(err as Error).message}); default view.`;
+  const readCameras = async (jobId: string, items: Artifact[]): Promise<CamerasDoc | null> => {
+    const art = findArtifact(items, "cameras", "cameras.json");
+    if (!art) return null;
+    const doc = (await (await getRaw(artifactUrl(jobId, art.name))).json()) as CamerasDoc;
+    return doc.cameras?.length ? doc : null;
+  };
+  /** The newest finished SfM job of the same scene: its cameras are in the normalised frame the jobs share. */
+  const sceneCameras = async (): Promise<CamerasDoc | null> => {
+    const jobs = await ok(api.GET("/api/v1/jobs", { params: { query: { scene_id: job.scene_id, state: "succeeded", limit: 20 } } }));
+    const sfm = jobs.items.find((j) => j.method === "sfm" && j.id !== id);
+    if (!sfm) return null;
+    const items = await ok(api.GET("/api/v1/jobs/{job_id}/artifacts", { params: { path: { job_id: sfm.id } } })).then((l) => l.items);
+    return readCameras(sfm.id, items);
+  };
+  let camNote = "No cameras yet: starting from a default view.";
+  try {
+    const own = await readCameras(id, artifacts);
+    let fr = own ? camerasInFrames(own) : { normalised: null, input: null };
+    let cams = own?.cameras ?? [];
+    if (own) camNote = `Starting at camera ${cams.find((c) => !c.split || c.split === "train")?.name ?? cams[0].name ?? 0} of ${cams.length}.`;
+    if (!fr.normalised) {
+      // This job's cameras cannot give render poses (none yet, or input frame without to_input).
+      const shared = await sceneCameras().catch(() => null);
+      if (shared) {
+        const sf = camerasInFrames(shared);
+        fr = { normalised: sf.normalised, input: fr.input ?? sf.input };
+        if (!cams.length) cams = shared.cameras ?? [];
+        camNote = `Starting at a camera of the scene's SfM (${cams.length} cameras).`;
+      } else if (own) camNote += " (cameras.json is in the input frame without to_input: the streamed view may be off.)";
     }
+    if (cams.length) {
+      orbit = orbitFromCameras(fr.normalised ?? cams);
+      orbitInput = orbitFromCameras(fr.input ?? cams);
+    }
+  } catch (err) {
+    camNote = `cameras.json unreadable (${(err as Error).message}); default view.`;
   }
 
   const splat = findArtifact(artifacts, "splat", ".splat");
