@@ -158,13 +158,13 @@ def trained(tmp_path_factory, datasets, ext):
     scene = _tiny_lego(datasets)
     events = []
     ctx = StageContext(out_dir=out, threads=2, resume=False, on_event=lambda k, d: events.append((k, d)))
-    m = train(scene, out, "preview", {**FAST, "max_steps": 250}, ctx)
+    m = train(scene, out, "preview", {**FAST, "max_steps": 200}, ctx)
     return out, scene, m, events
 
 
 def test_short_train_improves_and_writes_outputs(trained):
     out, scene, m, events = trained
-    assert m["steps"] == 250 and m["stopped_because"] == "max_steps"
+    assert m["steps"] == 200 and m["stopped_because"] == "max_steps"
     assert m["curve"][-1]["psnr"] > m["curve"][0]["psnr"] + 3
     assert m["psnr"] > 14
     saved = json.loads((out / "eval" / "metrics.json").read_text())
@@ -245,16 +245,16 @@ class _CancelAfter(StageContext):
 
 def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
     scene = _tiny_lego(datasets, n_train=6, n_test=2)
-    opts = {**FAST, "max_steps": 80, "eval_points": 2}
+    opts = {**FAST, "max_steps": 60, "eval_points": 2}
     ref = tmp_path / "ref"
     train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
     run = tmp_path / "run"
     with pytest.raises(Canceled):
-        train(scene, run, "preview", opts, _CancelAfter(out_dir=run, threads=1, resume=True, after=50))
+        train(scene, run, "preview", opts, _CancelAfter(out_dir=run, threads=1, resume=True, after=35))
     st = torch.load(run / "model" / "ckpt.pt", weights_only=False)
-    assert 0 < st["step"] < 80
+    assert 0 < st["step"] < 60
     m = train(scene, run, "preview", opts, StageContext(out_dir=run, threads=1, resume=True))
-    assert m["resumed_from_step"] == st["step"] and m["steps"] == 80
+    assert m["resumed_from_step"] == st["step"] and m["steps"] == 60
     a = torch.load(ref / "model" / "ckpt.pt", weights_only=False)["params"]
     b = torch.load(run / "model" / "ckpt.pt", weights_only=False)["params"]
     for k in a:

@@ -252,6 +252,13 @@ def _extent(scene: Scene) -> float:
     return float(1.1 * np.linalg.norm(cs - cs.mean(0), axis=1).max()) or 1.0
 
 
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
 def _peak_rss() -> int:
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
@@ -331,6 +338,7 @@ class Trainer:
         self.grad_acc = torch.zeros(self.n)
         self.grad_cnt = torch.zeros(self.n)
         self.resets_done = 0
+        self.cpu_seconds = 0.0
         self.resumed_from: int | None = None
 
     @property
@@ -346,7 +354,8 @@ class Trainer:
         return {"params": {k: v.detach().cpu() for k, v in self.params.items()}, "opt": self.opt.state_dict(),
                 "step": self.step, "elapsed": self.elapsed, "curve": self.curve, "gen": self.gen.get_state(),
                 "pyrng": self.pyrng.getstate(), "perm": self.perm, "grad_acc": self.grad_acc,
-                "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "config": self.cfg.to_dict(),
+                "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "cpu_seconds": self.cpu_seconds,
+                "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
                 "version": 1}
 
@@ -362,6 +371,7 @@ class Trainer:
         self.perm = list(st["perm"])
         self.grad_acc, self.grad_cnt = st["grad_acc"], st["grad_cnt"]
         self.resets_done = st["resets_done"]
+        self.cpu_seconds = float(st.get("cpu_seconds", 0.0))
         self.resumed_from = self.step
 
     def checkpoint(self) -> None:
@@ -510,6 +520,7 @@ class Trainer:
                     stopped = "plateau"
                     break
             t_step = time.perf_counter()
+            c_step = time.process_time()
             self.train_step(f)
             steps_here += 1
             f_after = self.frac()
@@ -521,6 +532,7 @@ class Trainer:
                 self.reset_opacity()
                 self.resets_done += 1
             self.elapsed += time.perf_counter() - t_step
+            self.cpu_seconds += time.process_time() - c_step
             now = time.perf_counter()
             if now - last_ckpt >= cfg.checkpoint_seconds:
                 self.checkpoint()
@@ -612,6 +624,9 @@ class Trainer:
             "method": "gaussians", "preset": cfg.preset, "device": self.backend,
             "psnr": ev["psnr"], "ssim": ev["ssim"], "n_views": ev.get("n_views", 0), "views": ev["views"],
             "train_seconds": round(self.elapsed, 3), "eval_seconds": round(eval_s, 3),
+            # CPU seconds of this process over the training steps (all threads): with the wall time it shows
+            # how much of the machine the run actually got when other processes share it
+            "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget,
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
@@ -635,4 +650,14 @@ def train(scene: Scene, out_dir: Path, preset: str | None = "balanced", options:
           ctx: StageContext | None = None) -> dict[str, Any]:
     cfg = make_config(preset, options)
     ctx = ctx or StageContext(out_dir=Path(out_dir))
-    return Trainer(scene, Path(out_dir), cfg, ctx).run()
+    try:
+        return Trainer(scene, Path(out_dir), cfg, ctx).run()
+    except MemoryError as e:
+        raise PipelineError("OUT_OF_MEMORY", f"out of host memory while training ({e})",
+                            details={"max_gaussians": cfg.max_gaussians or cfg.max_budget}) from e
+    except RuntimeError as e:
+        msg = str(e)
+        if "out of memory" in msg.lower() or "can't allocate memory" in msg.lower():
+            raise PipelineError("OUT_OF_MEMORY", f"out of memory while training: {msg[:200]}",
+                                details={"max_gaussians": cfg.max_gaussians or cfg.max_budget}) from e
+        raise

@@ -30,7 +30,7 @@ struct Window {
 // valid blur of k planes at once: in [k][H][W] -> out [k][H-10][W-10] (horizontal then vertical)
 void blur_valid(const float* in, float* out, float* tmp, int k, int H, int W, const Window& win) {
   const int Wo = W - KW + 1, Ho = H - KW + 1;
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads())
   for (int r = 0; r < k * H; ++r) {
     const float* src = in + static_cast<size_t>(r) * W;
     float* dst = tmp + static_cast<size_t>(r) * Wo;
@@ -40,7 +40,7 @@ void blur_valid(const float* in, float* out, float* tmp, int k, int H, int W, co
       dst[x] = acc;
     }
   }
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads())
   for (int r = 0; r < k * Ho; ++r) {
     const int p = r / Ho, y = r % Ho;
     const float* src = tmp + (static_cast<size_t>(p) * H + y) * Wo;
@@ -59,7 +59,7 @@ void blur_valid(const float* in, float* out, float* tmp, int k, int H, int W, co
 void blur_full(const float* in, float* out, float* tmp, int k, int H, int W, const Window& win) {
   const int Wo = W - KW + 1, Ho = H - KW + 1;
   // vertical transpose: tmp [k][H][Wo]
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads())
   for (int r = 0; r < k * H; ++r) {
     const int p = r / H, y = r % H;
     float* dst = tmp + static_cast<size_t>(r) * Wo;
@@ -73,7 +73,7 @@ void blur_full(const float* in, float* out, float* tmp, int k, int H, int W, con
       for (int x = 0; x < Wo; ++x) dst[x] += wj * s[x];
     }
   }
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 16) num_threads(threads())
   for (int r = 0; r < k * H; ++r) {
     const float* src = tmp + static_cast<size_t>(r) * Wo;
     float* dst = out + static_cast<size_t>(r) * W;
@@ -100,7 +100,7 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
   const size_t hw = static_cast<size_t>(H) * W;
   const float inv_n = 1.f / static_cast<float>(3 * hw);
   double l1 = 0.0;
-#pragma omp parallel for reduction(+ : l1) schedule(static) num_threads(threads())
+#pragma omp parallel for reduction(+ : l1) schedule(dynamic, 8192) num_threads(threads())
   for (int64_t i = 0; i < static_cast<int64_t>(3 * hw); ++i) {
     const float d = X[i] - Y[i];
     l1 += std::fabs(d);
@@ -114,7 +114,7 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     const size_t ho_wo = static_cast<size_t>(Ho) * Wo;
     // planes: x, y, xx, yy, xy for 3 channels = 15 planes
     std::vector<float> planes(15 * hw), tmp(15 * hw), blurred(15 * ho_wo);
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 8192) num_threads(threads())
     for (int64_t i = 0; i < static_cast<int64_t>(hw); ++i) {
       for (int c = 0; c < 3; ++c) {
         const float x = X[3 * i + c], y = Y[3 * i + c];
@@ -131,7 +131,7 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     const float C1 = 0.01f * 0.01f, C2 = 0.03f * 0.03f;
     const float scale = -w / static_cast<float>(3 * ho_wo);
     double ssum = 0.0;
-#pragma omp parallel for reduction(+ : ssum) schedule(static) num_threads(threads())
+#pragma omp parallel for reduction(+ : ssum) schedule(dynamic, 8192) num_threads(threads())
     for (int64_t i = 0; i < static_cast<int64_t>(ho_wo); ++i) {
       for (int c = 0; c < 3; ++c) {
         const float mx = blurred[(0 * 3 + c) * ho_wo + i], my = blurred[(1 * 3 + c) * ho_wo + i];
@@ -153,7 +153,7 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     ssim_mean = ssum / static_cast<double>(3 * ho_wo);
     std::vector<float> full(9 * hw);
     blur_full(gm.data(), full.data(), tmp.data(), 9, H, W, win);
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 8192) num_threads(threads())
     for (int64_t i = 0; i < static_cast<int64_t>(hw); ++i) {
       for (int c = 0; c < 3; ++c) {
         const float x = X[3 * i + c], y = Y[3 * i + c];

@@ -98,7 +98,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   float* pop = op.data_ptr<float>();
   float* pdep = dep.data_ptr<float>();
   float* pext = ext.data_ptr<float>();
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 2048) num_threads(threads())
   for (int64_t i = 0; i < n; ++i) {
     const float* p = P + 3 * i;
     const float* R = cam.R;
@@ -194,7 +194,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   float* pgO = gO.data_ptr<float>();
   float* pgS0 = gS0.data_ptr<float>();
   float* pgSN = gSN.data_ptr<float>();
-#pragma omp parallel for schedule(static) num_threads(threads())
+#pragma omp parallel for schedule(dynamic, 2048) num_threads(threads())
   for (int64_t i = 0; i < n; ++i) {
     // opacity (sigmoid) gets its gradient even when culled only through the rasterizer, which is 0 then
     const float o = OP[i];
@@ -340,7 +340,7 @@ void adam_step(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::
   const float fb1 = b1, fb2 = b2, feps = eps;
   const float step = lr / (1.0 - std::pow(b1, static_cast<double>(t)));
   const float ibc2 = 1.0 / (1.0 - std::pow(b2, static_cast<double>(t)));
-#pragma omp parallel for simd schedule(static) num_threads(threads())
+#pragma omp parallel for simd schedule(dynamic, 16384) num_threads(threads())
   for (int64_t i = 0; i < n; ++i) {
     const float gi = g[i];
     const float mi = fb1 * pm[i] + (1.f - fb1) * gi;

@@ -83,12 +83,13 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   });
   const int64_t nv = static_cast<int64_t>(order.size());
 
-  // counting sort into tiles, in depth order, parallel over chunks of the depth-sorted list
-  const int nthreads = std::max(1, threads());
-  std::vector<int32_t> counts(static_cast<size_t>(nthreads) * ntiles, 0);
-#pragma omp parallel num_threads(nthreads)
-  for (int t = omp_get_thread_num(); t < nthreads; t += omp_get_num_threads()) {
-    const int64_t lo = nv * t / nthreads, hi = nv * (t + 1) / nthreads;
+  // counting sort into tiles, in depth order, parallel over chunks of the depth-sorted list (more chunks than
+  // threads, dynamically scheduled, so a descheduled thread on a shared machine does not stall the rest)
+  const int nchunks = std::max(1, std::min<int>(8 * threads(), static_cast<int>(nv / 256) + 1));
+  std::vector<int32_t> counts(static_cast<size_t>(nchunks) * ntiles, 0);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
+  for (int t = 0; t < nchunks; ++t) {
+    const int64_t lo = nv * t / nchunks, hi = nv * (t + 1) / nchunks;
     int32_t* c = counts.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
       const int32_t* r = rect.data() + 4 * order[k].second;
@@ -98,11 +99,11 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   }
   auto offsets = torch::empty({ntiles + 1}, torch::kInt32);
   int32_t* off = offsets.data_ptr<int32_t>();
-  std::vector<int32_t> start(static_cast<size_t>(nthreads) * ntiles);
+  std::vector<int32_t> start(static_cast<size_t>(nchunks) * ntiles);
   int64_t total = 0;
   for (int tile = 0; tile < ntiles; ++tile) {
     off[tile] = static_cast<int32_t>(total);
-    for (int t = 0; t < nthreads; ++t) {
+    for (int t = 0; t < nchunks; ++t) {
       start[static_cast<size_t>(t) * ntiles + tile] = static_cast<int32_t>(total);
       total += counts[static_cast<size_t>(t) * ntiles + tile];
     }
@@ -111,9 +112,9 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   TORCH_CHECK(total < (int64_t(1) << 31), "too many gaussian-tile pairs");
   auto ids = torch::empty({total}, torch::kInt32);
   int32_t* idp = ids.data_ptr<int32_t>();
-#pragma omp parallel num_threads(nthreads)
-  for (int t = omp_get_thread_num(); t < nthreads; t += omp_get_num_threads()) {
-    const int64_t lo = nv * t / nthreads, hi = nv * (t + 1) / nthreads;
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
+  for (int t = 0; t < nchunks; ++t) {
+    const int64_t lo = nv * t / nchunks, hi = nv * (t + 1) / nchunks;
     int32_t* s = start.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
       const int32_t g = order[k].second;
@@ -169,6 +170,20 @@ static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int
   h0 = lo_x > 7.0f ? 1 : 0;
   h1 = hi_x < 8.0f ? 0 : 1;
   return r0 <= r1 && h0 <= h1 && hi_x >= 0.f && lo_x <= 15.f;
+}
+
+// Halves [h0, h1] of one tile row that the ellipse {alpha >= 1/255} crosses (exact per-row bound with a
+// 0.5 px margin); false when the row misses it. k2 = 2 ln(255 o), conic (a, b, c), dy = row centre - my.
+static inline bool row_span(float mx, float dy, float a, float b, float c, float k2, int x0, int hb0, int hb1,
+                            int& h0, int& h1) {
+  const float disc = b * b * dy * dy - a * (c * dy * dy - k2);
+  if (disc < 0.f) return false;
+  const float sq = std::sqrt(disc);
+  const float xl = mx + (-b * dy - sq) / a - 0.5f - static_cast<float>(x0);
+  const float xr = mx + (-b * dy + sq) / a + 0.5f - static_cast<float>(x0);
+  h0 = std::max(hb0, xl > 7.5f ? 1 : 0);
+  h1 = std::min(hb1, xr < 8.5f ? 0 : 1);
+  return h0 <= h1 && xr >= 0.5f && xl <= 15.5f;
 }
 
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
@@ -227,10 +242,13 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
       const v8f kf = splat(static_cast<float>(k - s));
       v8i dead = splati(0);
+      const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
       for (int row = r0; row <= r1; ++row) {
         const float dy = static_cast<float>(y0 + row) + 0.5f - my;
+        int rh0, rh1;
+        if (!row_span(mx, dy, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
         const float cdy = -0.5f * c * dy * dy;
-        for (int h = h0; h <= h1; ++h) {
+        for (int h = rh0; h <= rh1; ++h) {
           const int v = 2 * row + h;
           const v8f dx = pxh[h] - mx;
           const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
@@ -345,11 +363,14 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
             s_g = s_mx, s_bb = s_mx, s_abs = s_mx;
         const v8f zero = splat(0.f);
+        const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
         for (int row = r0; row <= r1; ++row) {
           const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
+          int rh0, rh1;
+          if (!row_span(mx, dyf, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
           const v8f dy = splat(dyf);
           const float cdy = -0.5f * c * dyf * dyf;
-          for (int hh = h0; hh <= h1; ++hh) {
+          for (int hh = rh0; hh <= rh1; ++hh) {
             const int v = 2 * row + hh;
             const v8f dx = pxh[hh] - mx;
             const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
@@ -395,7 +416,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float* gcol = g_colors.data_ptr<float>();
   float* go = g_opac.data_ptr<float>();
   float* ga = g_abs.data_ptr<float>();
-#pragma omp parallel for schedule(static) num_threads(nthreads)
+#pragma omp parallel for schedule(dynamic, 4096) num_threads(nthreads)
   for (int64_t i = 0; i < n; ++i) {
     float acc[NG] = {0};
     for (int t = 0; t < nthreads; ++t) {
