@@ -7,6 +7,21 @@ info:
     follow them live, download artifacts and render views. All `/api/v1` endpoints need
     `Authorization: Bearer <token>` (tokens: `photofield token create NAME`). Errors are RFC 9457
     `application/problem+json` documents with a stable `code`. Another owner's ids answer 404.
+
+    Clients that cannot set headers (EventSource, WebSocket) may pass the token as `?access_token=`.
+
+    **Server-sent events** (`GET /api/v1/jobs/{job_id}/events`): each stored event is sent with `id:` (resume
+    with `Last-Event-ID`), `event:` one of `state`, `stage`, `progress` (the current stage's own fraction),
+    `warning`, `log`, and JSON `data:`. After each batch an `event: job` carries the full Job; `event: end`
+    closes the stream once the job is finished.
+
+    **Live frames** (`WS /api/v1/jobs/{job_id}/stream?access_token=…`, not expressible in OpenAPI): the client
+    sends JSON `{"pose": [16 numbers, camera-to-world row-major, OpenCV axes, the normalised frame of the job's
+    cameras.json], "w": int, "h": int, "fov": degrees, "seq": int, "moving": bool}`; only the newest request
+    is rendered (stale ones are dropped). Each answer is a text message `{"seq", "w", "h", "render_ms"}`
+    followed by a binary JPEG, or a text `{"seq", "error", "code"}`. When training writes a new checkpoint
+    the last view is re-rendered unasked (same `seq`). While `moving` is true the server may lower the
+    resolution to keep up.
 servers:
   - url: /
 security:
@@ -132,7 +147,7 @@ paths:
     parameters: [{$ref: "#/components/parameters/SceneId"}]
     post:
       tags: [uploads]
-      summary: Upload images (many files per request, field `files`; a zip is expanded)
+      summary: Upload images (many files per request, field `files`; a zip is expanded, a video is sampled into frames)
       description: Each file is content-sniffed and decoded; the answer says per file whether it was accepted and why not.
       operationId: uploadImages
       requestBody:

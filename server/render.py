@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from server.problems import Problem
-from worker.scene import Camera
+from worker.scene import Camera, Scene
 
 _lock = threading.Lock()
 
@@ -36,11 +36,9 @@ def parse_pose(pose: str, job_dir: Path) -> np.ndarray:
     return m
 
 
-def _cameras(job_dir: Path):
-    import json
-
-    meta = json.loads((job_dir / "exports" / "cameras.json").read_text())
-    return [Camera(**c) for c in meta["cameras"]]
+def _cameras(job_dir: Path) -> list[Camera]:
+    """The job's cameras in the normalised frame the renderers use (written by the pipeline)."""
+    return Scene.load(job_dir / "scene").cameras
 
 
 def make_camera(c2w: np.ndarray, w: int, h: int, fov_deg: float) -> Camera:
@@ -59,7 +57,7 @@ def _checkpoint_stamp(job_dir: Path) -> float:
 def get_renderer(st, job_id: str, method: str):
     job_dir = st.storage.job_dir(job_id)
     if method == "sfm":
-        stamp = (job_dir / "sfm" / "scene" / "points.npz")
+        stamp = (job_dir / "scene" / "points.npz")
         key = stamp.stat().st_mtime if stamp.exists() else -1.0
     else:
         key = _checkpoint_stamp(job_dir)

@@ -126,3 +126,18 @@ def test_abandoned_chunked_uploads_are_swept(client, auth, scene, settings):
     Worker(settings).reap()
     assert not folder.exists()
     assert client.get(f"/api/v1/uploads/{up['id']}", headers=auth).status_code == 404
+
+
+def test_a_video_upload_becomes_sharp_frames(client, auth, scene, datasets, tmp_path):
+    frames = sorted((datasets / "ngp_fox").rglob("*.jpg"))[:24]
+    first = cv2.imread(str(frames[0]))
+    h, w = first.shape[:2]
+    path = tmp_path / "walk.mp4"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 8, (w, h))
+    for f in frames:
+        vw.write(cv2.resize(cv2.imread(str(f)), (w, h)))
+    vw.release()
+    body = upload(client, auth, scene["id"], [("walk.mp4", path.read_bytes())]).json()
+    names = [f["image"]["name"] for f in body["files"] if f["accepted"]]
+    assert len(names) >= 8 and all(n.startswith("walk__") for n in names)
+    assert body["rejected"] == 0

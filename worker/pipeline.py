@@ -87,6 +87,7 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
         report["eval_split"] = split
 
         with stage("export"):
+            scene.save(out / "scene")  # normalised cameras + points: what the renderers and the stream use
             export_scene(scene, out / "exports")
         if req.method != "sfm":
             from worker.methods import get_method
@@ -187,14 +188,13 @@ def _sfm_key(ingested, config) -> str:
 
 
 def export_scene(scene: Scene, exports: Path) -> None:
-    """cameras.json (normalised frame + to_input), points.ply (input frame), sparse.zip when SfM ran."""
+    """cameras.json (normalised frame + to_input), points.ply (input frame), sparse.zip when SfM ran.
+    Expects scene.save(exports.parent / "scene") to have run."""
     import trimesh
 
     exports.mkdir(parents=True, exist_ok=True)
-    scene.save(exports / ".scene")
-    meta = json.loads((exports / ".scene" / "cameras.json").read_text())
-    write_json(exports / "cameras.json", meta)
-    shutil.rmtree(exports / ".scene", ignore_errors=True)
+    meta = json.loads((exports.parent / "scene" / "cameras.json").read_text())
+    write_json(exports / "cameras.json", {"frame": "normalised", **meta})
     if len(scene.points):
         T = np.asarray(scene.to_input)
         pts = scene.points @ T[:3, :3].T + T[:3, 3]

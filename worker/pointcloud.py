@@ -17,7 +17,7 @@ class PointRenderer:
 
     @classmethod
     def from_job(cls, job_dir: Path) -> PointRenderer:
-        scene = Scene.load(job_dir / "sfm" / "scene")
+        scene = Scene.load(job_dir / "scene")
         return cls(scene.points, scene.colors)
 
     def render(self, cam: Camera) -> np.ndarray:

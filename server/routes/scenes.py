@@ -18,7 +18,7 @@ from sqlalchemy import func, select
 from server.auth import Principal, authenticate
 from server.deps import owned_scene, state
 from server.problems import Problem
-from worker.ingest import IngestConfig, probe_image
+from worker.ingest import IngestConfig, _looks_like_video, probe_image
 from worker.ingest.archive import extract_zip
 from worker.runtime import jobs as jobstate
 from worker.storage import safe_name
@@ -159,6 +159,10 @@ class _Ingestor:
             head = f.read(4)
         if head == b"PK\x03\x04":
             return self.add_zip(name, path)
+        with open(path, "rb") as f:
+            head12 = f.read(12)
+        if _looks_like_video(head12):
+            return self.add_video(name, path)
         probe = probe_image(path, self.cfg)
         if not probe.ok:
             return self.reject(name, probe.code or "UPLOAD_INVALID", probe.reason or "not an image")
@@ -202,6 +206,23 @@ class _Ingestor:
             for f in sorted(p for p in root.rglob("*") if p.is_file()):
                 rel = f.relative_to(root).as_posix()
                 self.add_file(rel.replace("/", "__"), f)
+
+    def add_video(self, name: str, path: Path) -> None:
+        """A phone video: the sharpest frame of each time slot becomes an image of the scene."""
+        from worker.context import StageContext
+        from worker.errors import PipelineError
+        from worker.ingest.video import ingest_video
+
+        lim = self.st.settings.limits
+        with tempfile.TemporaryDirectory(dir=self.st.storage.root / "tmp") as d:
+            cfg = IngestConfig(max_pixels=lim.max_pixels, preflight=False)
+            try:
+                res = ingest_video(path, Path(d), cfg, StageContext(out_dir=Path(d)))
+            except PipelineError as e:
+                return self.reject(name, e.code, e.message)
+            stem = Path(safe_name(name, "video")).stem
+            for im in res.images:
+                self.add_file(f"{stem}__{Path(im.name).name}", Path(im.path))
 
     def summary(self) -> dict[str, Any]:
         acc = sum(1 for r in self.results if r["accepted"])
