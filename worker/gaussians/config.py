@@ -71,8 +71,8 @@ PRESETS: dict[str, GaussiansConfig] = {
         ssim_weight=0.0, min_psnr=18.0),
     # ~10 min
     "balanced": GaussiansConfig(
-        preset="balanced", max_seconds=540.0, init_random=10_000, res_schedule=((0.0, 0.25), (0.06, 0.5), (0.3, 1.0)),
-        densify_every=100, densify_from_step=50, densify_until_frac=0.6, ssim_weight=0.2, ssim_from_frac=0.5),
+        preset="balanced", max_seconds=540.0, init_random=10_000, res_schedule=((0.0, 0.25), (0.05, 0.5), (0.45, 1.0)),
+        densify_every=100, densify_from_step=50, densify_until_frac=0.5, ssim_weight=0.2, ssim_from_frac=0.5),
     "quality": GaussiansConfig(
         preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
