@@ -10,6 +10,7 @@ import resource
 import time
 from collections import defaultdict
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -650,6 +651,8 @@ def train(scene: Scene, out_dir: Path, preset: str | None = "balanced", options:
           ctx: StageContext | None = None) -> dict[str, Any]:
     cfg = make_config(preset, options)
     ctx = ctx or StageContext(out_dir=Path(out_dir))
+    if (options or {}).get("seed") is None and ctx.seed:
+        cfg = replace(cfg, seed=int(ctx.seed))
     try:
         return Trainer(scene, Path(out_dir), cfg, ctx).run()
     except MemoryError as e:
