@@ -447,3 +447,13 @@ def test_zipped_dataset_with_transforms(tmp_path):
     res = ingest(z, tmp_path / "work", IngestConfig(), ctx_for(tmp_path))
     assert res.kind == "transforms" and len(res.known_poses.cameras) == 10
     assert all(Path(c.image_path).is_relative_to(tmp_path / "work") for c in res.known_poses.cameras)
+
+
+def test_pose_file_as_the_input(tmp_path):
+    """`reconstruct --poses FILE` hands the pose file itself to ingest."""
+    res = ingest(D / "nerf_synthetic_lego" / "transforms_train.json", tmp_path / "work", IngestConfig(),
+                 ctx_for(tmp_path))
+    assert res.kind == "transforms" and len(res.known_poses.cameras) >= 100
+    res = ingest(D / "beer_can_colmap" / "sparse" / "0" / "cameras.bin", tmp_path / "work2", IngestConfig(),
+                 ctx_for(tmp_path))
+    assert res.kind == "colmap" and len(res.known_poses.cameras) == 71

@@ -166,6 +166,10 @@ def ingest(input_path: Path, work_dir: Path, config: IngestConfig, ctx: StageCon
         if imageio.sniff(head) is not None:
             raise PipelineError("TOO_FEW_IMAGES", "A single image cannot be reconstructed; at least "
                                 f"{config.min_images} are needed.", details={"images": 1})
+        from worker.ingest.poses import detect_known_poses, ingest_known_poses
+
+        if detect_known_poses(input_path) is not None:  # a pose file given as the input (reconstruct --poses)
+            return _finish(ingest_known_poses(input_path, input_path.parent, work_dir, config, ctx), ctx)
         raise PipelineError("UPLOAD_INVALID", f"{input_path.name} is not an image folder, a zip or a video.")
 
     from worker.ingest.poses import detect_known_poses, ingest_known_poses

@@ -44,10 +44,13 @@ def detect_known_poses(path: Path) -> tuple[str, Path] | None:
     return None
 
 
-def _image_root(images_root: Path, model_dir: Path) -> Path:
-    """Where the COLMAP model's image names resolve: <root>/images, else <root>."""
-    for cand in (images_root / "images", images_root, model_dir.parent.parent / "images", model_dir.parent / "images"):
-        if cand.is_dir():
+def _image_root(images_root: Path, model_dir: Path, probe: str | None = None) -> Path:
+    """Where the COLMAP model's image names resolve: the first of <root>/images, <root>, the model's
+    dataset folder's images/ that holds the image `probe`."""
+    cands = [images_root / "images", images_root, model_dir.parent.parent / "images", model_dir.parent / "images",
+             model_dir.parent.parent.parent / "images"]
+    for cand in cands:
+        if cand.is_dir() and (probe is None or (cand / probe).is_file()):
             return cand
     return images_root
 
@@ -141,7 +144,8 @@ def _load_colmap(model_dir: Path, images_root: Path, work_dir: Path, ctx: StageC
     if rec.num_reg_images() == 0:
         raise PipelineError("POSES_INVALID", f"The COLMAP model in {model_dir} has no registered images.")
     check_camera_models(rec)
-    img_root = _image_root(Path(images_root), model_dir)
+    first = rec.images[rec.reg_image_ids()[0]].name
+    img_root = _image_root(Path(images_root), model_dir, first)
     missing = [rec.images[i].name for i in rec.reg_image_ids() if not (img_root / rec.images[i].name).is_file()]
     if missing:
         raise PipelineError("POSES_INVALID", f"{len(missing)} image(s) of the COLMAP model are missing under "
