@@ -176,7 +176,7 @@ def test_short_train_improves_and_writes_outputs(trained):
     assert all({"t", "step", "psnr"} <= set(c) for c in saved["curve"])
     for c in scene.test:
         assert (out / "eval" / "renders" / (Path(c.name).stem + ".png")).exists()
-    for f in ("splat.ply", "scene.splat", "cameras.json"):
+    for f in ("splat.ply", "scene.splat"):  # cameras.json is written by the pipeline for every method
         assert (out / "exports" / f).stat().st_size > 0
     assert (out / "model" / "ckpt.pt").exists()
     assert any(k == "progress" and "n_gaussians" in d["metrics"] for k, d in events)
@@ -210,7 +210,9 @@ def test_exports_parse_in_input_frame(trained):
     assert np.allclose(sp["means"], xyz[order], atol=1e-6)
     assert np.allclose(sp["scales"], np.exp(np.stack([ply[f"scale_{i}"] for i in range(3)], 1))[order], rtol=1e-5)
     assert np.abs(np.linalg.norm(sp["quats"], axis=1) - 1).max() < 0.05
-    cams = json.loads((out / "exports" / "cameras.json").read_text())["cameras"]
+    from worker.pipeline import cameras_document
+
+    cams = cameras_document(scene)["cameras"]
     c0 = next(c for c in cams if c["name"] == scene.cameras[0].name)
     exp = scene.to_input @ np.asarray(scene.cameras[0].c2w)
     assert np.allclose(np.asarray(c0["c2w"])[:3, 3], exp[:3, 3], atol=1e-6)

@@ -65,8 +65,14 @@ def test_gaussians_job_with_known_poses_streams_and_exports(live_server, dataset
         assert len(m.get("curve", [])) >= 1
         names = {a["name"] for a in c.get(f"/api/v1/jobs/{job['id']}/artifacts").json()["items"]}
         assert {"splat.ply", "scene.splat", "cameras.json", "metrics.json", "report.json"} <= names
-        cams = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json").content)["cameras"]
-        pose = [x for row in cams[0]["c2w"] for x in row]
+        doc = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json").content)
+        assert doc["frame"] == "input" and len(doc["cameras"]) == N_IMAGES
+        # the stream takes normalised poses: map the first camera back with inv(to_input)
+        import numpy as np
+
+        m = np.linalg.inv(np.asarray(doc["to_input"])) @ np.asarray(doc["cameras"][0]["c2w"])
+        m[:3, :3] /= np.linalg.norm(m[:3, :3], axis=0, keepdims=True)
+        pose = m.reshape(-1).tolist()
         head, frame = asyncio.run(stream_one_frame(live_server.url, live_server.token, job["id"], pose))
         img = cv2.imdecode(np.frombuffer(frame, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape[:2] == (96, 128) and img.std() > 5  # a rendered object, not a blank frame

@@ -187,14 +187,28 @@ def _sfm_key(ingested, config) -> str:
     return h.hexdigest()[:16]
 
 
+def cameras_document(scene: Scene) -> dict[str, Any]:
+    """The cameras.json export: every camera in the input's frame (OpenCV axes), plus `to_input` so a viewer
+    can map poses back to the normalised frame the render stream takes (normalised = inv(to_input) · input,
+    rotation columns renormalised)."""
+    T = np.asarray(scene.to_input, np.float64)
+    cams = []
+    for c in scene.cameras:
+        m = T @ c.c2w_np
+        m[:3, :3] /= np.linalg.norm(m[:3, :3], axis=0, keepdims=True)
+        cams.append({"name": c.name, "split": c.split, "width": c.width, "height": c.height, "fx": c.fx,
+                     "fy": c.fy, "cx": c.cx, "cy": c.cy, "c2w": m.tolist(), "axes": "opencv"})
+    return {"frame": "input", "to_input": T.tolist(), "background": scene.background, "bounded": scene.bounded,
+            "radius": float(scene.radius), "source": scene.source, "cameras": cams}
+
+
 def export_scene(scene: Scene, exports: Path) -> None:
     """cameras.json (normalised frame + to_input), points.ply (input frame), sparse.zip when SfM ran.
     Expects scene.save(exports.parent / "scene") to have run."""
     import trimesh
 
     exports.mkdir(parents=True, exist_ok=True)
-    meta = json.loads((exports.parent / "scene" / "cameras.json").read_text())
-    write_json(exports / "cameras.json", {"frame": "normalised", **meta})
+    write_json(exports / "cameras.json", cameras_document(scene))
     if len(scene.points):
         T = np.asarray(scene.to_input)
         pts = scene.points @ T[:3, :3].T + T[:3, 3]

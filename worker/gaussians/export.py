@@ -7,7 +7,6 @@ when R is the identity (the case for our normalisation, which only scales and sh
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -139,23 +138,8 @@ def read_splat(path: Path) -> dict[str, np.ndarray]:
             "quats": (raw["rot"].astype(np.float32) - 128) / 128}
 
 
-def write_cameras(path: Path, cameras: list[Any], to_input: np.ndarray) -> None:
-    s, R, t = _similarity(to_input)
-    out = []
-    for c in cameras:
-        m = np.asarray(c.c2w, dtype=np.float64)
-        c2w = np.eye(4)
-        c2w[:3, :3] = R @ m[:3, :3]
-        c2w[:3, 3] = s * (R @ m[:3, 3]) + t
-        out.append({"name": c.name, "split": c.split, "width": c.width, "height": c.height, "fx": c.fx,
-                    "fy": c.fy, "cx": c.cx, "cy": c.cy, "c2w": c2w.tolist(), "axes": "opencv"})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"frame": "input", "cameras": out}, indent=1))
-
-
 def export_all(out_dir: Path, g: dict[str, np.ndarray], scene: Any) -> dict[str, int]:
     ex = out_dir / "exports"
     gi = to_input_frame(g, scene.to_input)
     sizes = {"splat.ply": write_ply(ex / "splat.ply", gi), "scene.splat": write_splat(ex / "scene.splat", gi)}
-    write_cameras(ex / "cameras.json", scene.cameras, scene.to_input)
-    return sizes
+    return sizes  # cameras.json is the pipeline's (one writer for every method)
