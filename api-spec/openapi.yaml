@@ -115,7 +115,7 @@ paths:
       operationId: listScenes
       parameters:
         - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 500, default: 100}}
-        - {name: offset, in: query, schema: {type: integer, minimum: 0, default: 0}}
+        - {name: offset, in: query, schema: {type: integer, minimum: 0, maximum: 1000000000, default: 0}}
       responses:
         "200": {description: Scenes, content: {application/json: {schema: {$ref: "#/components/schemas/SceneList"}}}}
         "401": {$ref: "#/components/responses/Problem"}
@@ -269,7 +269,7 @@ paths:
         - {name: scene_id, in: query, schema: {type: string}}
         - {name: state, in: query, schema: {$ref: "#/components/schemas/JobState"}}
         - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 500, default: 100}}
-        - {name: offset, in: query, schema: {type: integer, minimum: 0, default: 0}}
+        - {name: offset, in: query, schema: {type: integer, minimum: 0, maximum: 1000000000, default: 0}}
       responses:
         "200": {description: Jobs, content: {application/json: {schema: {$ref: "#/components/schemas/JobList"}}}}
         "401": {$ref: "#/components/responses/Problem"}

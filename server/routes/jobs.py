@@ -76,7 +76,7 @@ def create_job(scene_id: str, body: JobCreate, request: Request, p: Principal = 
 @router.get("/jobs", responses={401: {}, 422: {}})
 def list_jobs(request: Request, scene_id: str | None = None,
               state_: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = Query(None, alias="state"),
-              limit: int = Query(100, ge=1, le=500), offset: int = Query(0, ge=0),
+              limit: int = Query(100, ge=1, le=500), offset: int = Query(0, ge=0, le=1_000_000_000),
               p: Principal = Depends(authenticate)):
     st = state(request)
     with st.db.session() as s:

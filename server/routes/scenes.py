@@ -60,7 +60,7 @@ def create_scene(request: Request, body: SceneCreate | None = None, p: Principal
 
 
 @router.get("/scenes", responses={401: {}, 422: {}})
-def list_scenes(request: Request, limit: int = Query(100, ge=1, le=500), offset: int = Query(0, ge=0),
+def list_scenes(request: Request, limit: int = Query(100, ge=1, le=500), offset: int = Query(0, ge=0, le=1_000_000_000),
                 p: Principal = Depends(authenticate)):
     st = state(request)
     with st.db.session() as s:
