@@ -14,7 +14,6 @@ import csv
 import hashlib
 import json
 import os
-import platform
 import shutil
 import tempfile
 import time
@@ -25,23 +24,12 @@ import httpx
 import numpy as np
 
 from server.launch import start_server
+from worker.bench.common import machine_info
 from worker.settings import get_settings
 
 
 def _datasets() -> Path:
     return Path(os.environ.get("PHOTOFIELD_DATASETS", get_settings().datasets_dir)).resolve()
-
-
-def _machine() -> dict[str, Any]:
-    cpu = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cores": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "gpu": None}
 
 
 async def _poll(client: httpx.AsyncClient, job_id: str, until: float, lat: list[float], errors: list[str]):
@@ -119,7 +107,7 @@ def run_load_bench(out: Path, quick: bool = False) -> dict[str, Any]:
     redis = os.environ.get("PHOTOFIELD_TEST_REDIS", "redis://127.0.0.1:6379")
     if not quick:
         shapes["postgres+redis"] = {"pg": pg, "redis": redis}
-    results: dict[str, Any] = {"machine": _machine(), "clients": clients, "seconds": seconds, "shapes": {}}
+    results: dict[str, Any] = {"machine": machine_info(), "clients": clients, "seconds": seconds, "shapes": {}}
     for shape, cfg in shapes.items():
         tmp = Path(tempfile.mkdtemp(prefix="pf-load-"))
         data = tmp / "data"
