@@ -48,6 +48,7 @@ class NerfConfig:
     lr: float = 1e-2
     lr_final_factor: float = 0.05
     warmup_steps: int = 0
+    random_background: bool = True  # synthetic RGBA sets: train on random backgrounds
     train_scale: float = 1.0
     max_train_images: int = 0
     # evaluation / checkpoints
@@ -100,6 +101,7 @@ _HELP = {
     "samples_per_step": "target field samples per training step (the ray count adapts)",
     "lr": "Adam learning rate",
     "train_scale": "training image scale (1: full resolution)",
+    "random_background": "train RGBA sets on random background colours (keeps empty space transparent)",
     "eval_every_seconds": "training seconds between held-out evaluations (PSNR curve)",
     "eval_max_views": "test views in the final evaluation (0: all)",
     "export_onnx": "export exports/field.onnx (checked with onnxruntime)",

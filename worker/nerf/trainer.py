@@ -100,14 +100,20 @@ def load_model(out_dir: Path, device: str = "cpu") -> tuple[Model, dict]:
 class _Data:
     """All training pixels, flattened, plus per-image camera parameters for vectorised ray generation."""
 
-    def __init__(self, cams: list[Camera], background: str | None, device: str):
-        imgs, meta, offs = [], [], [0]
+    def __init__(self, cams: list[Camera], background: str | None, device: str, random_bg: bool = False):
+        imgs, transp, meta, offs = [], [], [], [0]
         for c in cams:
             img = load_image(c, background, (c.width, c.height))
+            if random_bg:  # keep (on black, 1 - alpha) so any background can be composited per ray
+                on_black = load_image(c, "black", (c.width, c.height))
+                on_white = img if background == "white" else load_image(c, "white", (c.width, c.height))
+                transp.append(torch.from_numpy((on_white - on_black)[..., :1].reshape(-1, 1)).half())
+                img = on_black
             imgs.append(torch.from_numpy(img.reshape(-1, 3)).half())
             offs.append(offs[-1] + c.width * c.height)
             meta.append([c.fx, c.fy, c.cx, c.cy, c.width])
         self.rgb = torch.cat(imgs).to(device)
+        self.transparency = torch.cat(transp).to(device) if random_bg else None
         self.offsets = torch.tensor(offs, dtype=torch.int64, device=device)
         self.meta = torch.tensor(meta, dtype=torch.float32, device=device)
         self.c2w = torch.tensor(np.stack([c.c2w_np for c in cams]), dtype=torch.float32, device=device)
@@ -125,6 +131,10 @@ class _Data:
         d = torch.einsum("nij,nj->ni", c2w[:, :3, :3], dc)
         d = d / d.norm(dim=1, keepdim=True)
         return c2w[:, :3, 3].contiguous(), d.contiguous(), self.rgb[idx].float()
+
+    def target(self, idx: torch.Tensor, rgb: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
+        """Ground truth composited on per-ray backgrounds bg [R,3] (random_bg mode)."""
+        return rgb + self.transparency[idx].float() * bg
 
 
 def _eval_subset(scene: Scene, cfg) -> list[Camera]:
@@ -171,7 +181,8 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
         train_cams = [c.scaled(cfg.train_scale) for c in train_cams]
     if not train_cams:
         raise PipelineError("TOO_FEW_IMAGES", "no training cameras in the scene")
-    data = _Data(train_cams, scene.background, device)
+    random_bg = bool(cfg.random_background and scene.background is not None)
+    data = _Data(train_cams, scene.background, device, random_bg)
     bound = scene_bound(scene)
     max_res = cfg.max_resolution or int(max(64, min(4096, cfg.resolution_factor * footprint_resolution(scene, bound))))
     model = Model(cfg, bound, max_res, device, _bg(scene))
@@ -251,7 +262,12 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
         idx = torch.randint(0, data.total, (n_rays,), generator=gen).to(device)
         jitter = torch.rand(n_rays, generator=gen).to(device)
         o, d, gt = data.rays(idx)
-        pred, _, n_s = render_rays_train(field, o, d, model.grid, model.dt, model.bg, jitter)
+        bg = model.bg
+        if data.transparency is not None:
+            # random backgrounds force empty space to be transparent (no white "fog" in front of white)
+            bg = torch.rand(n_rays, 3, generator=gen).to(device)
+            gt = data.target(idx, gt, bg)
+        pred, _, n_s = render_rays_train(field, o, d, model.grid, model.dt, bg, jitter)
         loss = torch.mean((pred - gt) ** 2)
         if n_s:
             opt.zero_grad(set_to_none=True)
