@@ -1,7 +1,8 @@
 """`photofield bench load`: the service under concurrent clients, in the embedded and the scale-out shape.
 
 1. N clients poll a job's status and list its artifacts for D seconds while a training job runs on the
-   same machine: p50/p95/p99 latency and error rate per shape.
+   same machine, each once every POLL_INTERVAL seconds as a dashboard or client library does (an open
+   loop: a slow answer does not slow the offered load): p50/p95/p99 latency and error rate per shape.
 2. M concurrent uploads of the 49-image dtu_scan65 set (one multipart request each): MB/s, and every
    stored image checked against the local file's SHA-256 (nothing lost).
 Writes load.json, load.csv and load.png under --out.
@@ -32,10 +33,17 @@ def _datasets() -> Path:
     return Path(os.environ.get("PHOTOFIELD_DATASETS", get_settings().datasets_dir)).resolve()
 
 
-async def _poll(client: httpx.AsyncClient, job_id: str, until: float, lat: list[float], errors: list[str]):
+POLL_INTERVAL = 1.0  # seconds between one client's requests
+
+
+async def _poll(client: httpx.AsyncClient, job_id: str, until: float, lat: list[float], errors: list[str],
+                offset: float):
     paths = [f"/api/v1/jobs/{job_id}", f"/api/v1/jobs/{job_id}/artifacts"]
     i = 0
+    await asyncio.sleep(offset)  # clients spread over the interval, not in lockstep
+    nxt = time.monotonic()
     while time.monotonic() < until:
+        nxt += POLL_INTERVAL
         t0 = time.perf_counter()
         try:
             r = await client.get(paths[i % 2])
@@ -45,6 +53,7 @@ async def _poll(client: httpx.AsyncClient, job_id: str, until: float, lat: list[
             errors.append(type(e).__name__)
         lat.append((time.perf_counter() - t0) * 1000)
         i += 1
+        await asyncio.sleep(max(0.0, nxt - time.monotonic()))
 
 
 async def _poll_all(url: str, token: str, job_id: str, clients: int, seconds: float) -> dict[str, Any]:
@@ -54,9 +63,10 @@ async def _poll_all(url: str, token: str, job_id: str, clients: int, seconds: fl
     async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=30,
                                  limits=limits) as c:
         until = time.monotonic() + seconds
-        await asyncio.gather(*[_poll(c, job_id, until, lat, errors) for _ in range(clients)])
+        await asyncio.gather(*[_poll(c, job_id, until, lat, errors, i * POLL_INTERVAL / clients)
+                               for i in range(clients)])
     a = np.asarray(lat)
-    return {"requests": len(lat), "errors": len(errors), "error_rate": len(errors) / max(1, len(lat)),
+    return {"poll_interval_s": POLL_INTERVAL, "requests": len(lat), "errors": len(errors), "error_rate": len(errors) / max(1, len(lat)),
             "rps": len(lat) / seconds, "p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)),
             "p99_ms": float(np.percentile(a, 99)), "latencies_ms": a.tolist()}
 
@@ -174,7 +184,7 @@ def _write(out: Path, results: dict[str, Any]) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("latency (ms)")
     ax.set_ylabel("fraction of requests")
-    ax.set_title(f"{results['clients']} clients polling status + artifacts, training running")
+    ax.set_title(f"{results['clients']} clients polling every {POLL_INTERVAL:g} s, training running")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "load.png", dpi=110)

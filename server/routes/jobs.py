@@ -7,7 +7,7 @@ import json
 from typing import Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request
-from fastapi.responses import FileResponse, PlainTextResponse, Response, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 
@@ -95,7 +95,8 @@ def list_jobs(request: Request, scene_id: str | None = None,
 @router.get("/jobs/{job_id}", responses={401: {}, 404: {}})
 def get_job(job_id: str, request: Request, p: Principal = Depends(authenticate)):
     with state(request).db.session() as s:
-        return job_json(owned_job(s, p, job_id))
+        # The hottest endpoint (clients poll it): a ready JSONResponse skips FastAPI's re-encoding.
+        return JSONResponse(job_json(owned_job(s, p, job_id)))
 
 
 @router.delete("/jobs/{job_id}", status_code=204, responses={401: {}, 404: {}, 409: {}})
@@ -201,8 +202,8 @@ def list_artifacts(job_id: str, request: Request, p: Principal = Depends(authent
     with st.db.session() as s:
         owned_job(s, p, job_id)
         rows = s.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.name)).all()
-        return {"items": [{"name": a.name, "bytes": a.bytes, "media_type": a.media_type, "kind": a.kind}
-                          for a in rows]}
+        return JSONResponse({"items": [{"name": a.name, "bytes": a.bytes, "media_type": a.media_type,
+                                        "kind": a.kind} for a in rows]})
 
 
 @router.get("/jobs/{job_id}/artifacts/{name}", tags=["artifacts"], responses={206: {}, 401: {}, 404: {}, 416: {}})
