@@ -74,7 +74,6 @@ def test_short_train_improves_psnr(trained):
     assert len(saved["views"]) == len(scene.test)
     for c in scene.test:
         assert (out / "eval" / "renders" / (Path(c.name).stem + ".png")).exists()
-    assert (out / "exports" / "cameras.json").exists()
 
 
 def test_onnx_contract(trained):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -12,20 +11,6 @@ import torch
 
 from worker.nerf.field import OnnxField
 from worker.scene import Scene
-
-
-def write_cameras(scene: Scene, path: Path) -> None:
-    """Cameras in the INPUT frame (OpenCV axes), with the normalisation used internally."""
-    T = np.asarray(scene.to_input, np.float64)
-    s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
-    cams = []
-    for c in scene.cameras:
-        m = T @ c.c2w_np
-        m[:3, :3] /= s
-        cams.append({"name": c.name, "width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
-                     "cy": c.cy, "c2w": m.tolist(), "split": c.split})
-    path.write_text(json.dumps({"axes": "opencv", "frame": "input", "to_input": T.tolist(), "cameras": cams},
-                               indent=1))
 
 
 def _onnx_module(model, scene: Scene) -> OnnxField:

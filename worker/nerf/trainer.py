@@ -351,7 +351,6 @@ def _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_
     exports = out_dir / "exports"
     exports.mkdir(parents=True, exist_ok=True)
     try:
-        ex.write_cameras(scene, exports / "cameras.json")
         if cfg.export_onnx:
             ctx.progress(1.0, "exporting ONNX")
             metrics["onnx_check"] = ex.export_onnx(model, scene, exports / "field.onnx",
