@@ -193,13 +193,9 @@ def _has_alpha(path: str) -> bool:
     return im is not None and im.ndim == 3 and im.shape[2] == 4
 
 
-def normalise(scene: Scene) -> Scene:
-    """Centre on the point the cameras look at and scale so cameras sit at mean distance ~ 3 (bounded
-    scenes) or the points' robust extent is ~1 (unbounded). Records the inverse in `to_input`."""
-    c2ws = np.stack([c.c2w_np for c in scene.cameras])
-    centres = c2ws[:, :3, 3]
-    dirs = c2ws[:, :3, 2]
-    # least-squares point closest to all optical axes
+def axes_focus(centres: np.ndarray, dirs: np.ndarray) -> np.ndarray | None:
+    """The least-squares point closest to every optical axis (origin `centres`, unit `dirs`); None when the
+    axes are parallel."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for o, d in zip(centres, dirs, strict=True):
@@ -207,8 +203,19 @@ def normalise(scene: Scene) -> Scene:
         A += P
         b += P @ o
     try:
-        focus = np.linalg.solve(A, b)
+        return np.linalg.solve(A, b)
     except np.linalg.LinAlgError:
+        return None
+
+
+def normalise(scene: Scene) -> Scene:
+    """Centre on the point the cameras look at and scale so cameras sit at mean distance ~ 3 (bounded
+    scenes) or the points' robust extent is ~1 (unbounded). Records the inverse in `to_input`."""
+    c2ws = np.stack([c.c2w_np for c in scene.cameras])
+    centres = c2ws[:, :3, 3]
+    dirs = c2ws[:, :3, 2]
+    focus = axes_focus(centres, dirs)
+    if focus is None:
         focus = centres.mean(0)
     if not np.all(np.isfinite(focus)) or np.linalg.norm(focus - centres.mean(0)) > 10 * np.linalg.norm(
             centres - centres.mean(0), axis=1).mean() + 1e-9:

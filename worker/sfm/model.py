@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from worker.errors import PipelineError
-from worker.scene import Camera, Scene, normalise
+from worker.scene import Camera, Scene, axes_focus, normalise
 
 FISHEYE_MODELS = {"SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "FOV", "THIN_PRISM_FISHEYE",
                   "RAD_TAN_THIN_PRISM_FISHEYE"}
@@ -89,15 +89,8 @@ def is_bounded(scene: Scene) -> bool:
     centres, dirs = c2ws[:, :3, 3], c2ws[:, :3, 2]
     if len(centres) < 3:
         return False
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for o, d in zip(centres, dirs, strict=True):
-        P = np.eye(3) - np.outer(d, d)
-        A += P
-        b += P @ o
-    try:
-        focus = np.linalg.solve(A, b)
-    except np.linalg.LinAlgError:
+    focus = axes_focus(centres, dirs)
+    if focus is None:
         return False
     to_f = focus - centres
     dist = np.linalg.norm(to_f, axis=1)
