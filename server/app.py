@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
@@ -87,7 +86,3 @@ def _mount_web(app: FastAPI) -> None:
 _FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>Photofield</title></head>
 <body><h1>Photofield</h1><p>The web client is not built. Run <code>make web</code> (or <code>make serve</code>).
 The API lives under <a href="/api/docs">/api/v1</a>.</p></body></html>"""
-
-
-def static_root() -> Path:
-    return WEB_DIST

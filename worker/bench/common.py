@@ -61,7 +61,6 @@ def quick_lego(work: Path, n_train: int = 30, n_test: int = 6) -> Path:
 def _child(kw: dict[str, Any], q) -> None:
     """Runs in a fresh process so peak RSS and threads belong to this run alone."""
     from worker.context import StageContext, free_cores, pick_device
-    from worker.errors import PipelineError
     from worker.pipeline import ReconstructRequest, reconstruct
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -73,7 +72,7 @@ def _child(kw: dict[str, Any], q) -> None:
                        seed=kw.pop("seed", 0))
     try:
         reconstruct(ReconstructRequest(**kw), ctx)
-    except (PipelineError, Exception):  # the outcome, failures included, is in report.json
+    except Exception:  # the outcome, failures included, is in report.json
         pass
     q.put("done")
 

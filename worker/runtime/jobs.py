@@ -6,7 +6,7 @@ from __future__ import annotations
 from datetime import timedelta
 from typing import Any
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from worker.store import Database, Job, JobEvent, utcnow
@@ -135,15 +135,3 @@ def reap(db: Database, max_attempts: int) -> list[tuple[str, str]]:
                 add_event(s, job.id, "log", {"message": f"lease expired (worker {job.worker_id} lost); re-queued"})
                 requeue.append((job.id, job.pool))
     return requeue
-
-
-def cancel_orphans(db: Database) -> None:
-    """Queued jobs flagged for cancel and terminal jobs keep consistent (used at start-up)."""
-    with db.session() as s:
-        s.execute(update(Job).where(and_(Job.state == "queued", Job.cancel_requested.is_(True)))
-                  .values(state="canceled", finished_at=utcnow()))
-
-
-def queued_jobs(db: Database) -> list[tuple[str, str]]:
-    with db.session() as s:
-        return [(j.id, j.pool) for j in s.scalars(select(Job).where(or_(Job.state == "queued"))).all()]
