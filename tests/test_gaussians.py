@@ -206,8 +206,12 @@ def test_exports_parse_in_input_frame(trained):
     assert len(raw) == 32 * n
     sp = X.read_splat(out / "exports" / "scene.splat")
     imp = np.exp(ply["scale_0"] + ply["scale_1"] + ply["scale_2"]) / (1 + np.exp(-ply["opacity"]))
-    order = np.argsort(-imp, kind="stable")
-    assert np.allclose(sp["means"], xyz[order], atol=1e-6)
+    # every splat row is one of the ply's gaussians, and rows run from most to least important
+    # (compared with a tolerance: near-equal importances may sort either way in float32)
+    index = {tuple(r): i for i, r in enumerate(xyz.astype(np.float32).tolist())}
+    order = np.array([index[tuple(r)] for r in sp["means"].astype(np.float32).tolist()])
+    assert len(set(order.tolist())) == n
+    assert np.all(np.diff(imp[order]) <= 1e-5 * imp[order][:-1] + 1e-12)
     assert np.allclose(sp["scales"], np.exp(np.stack([ply[f"scale_{i}"] for i in range(3)], 1))[order], rtol=1e-5)
     assert np.abs(np.linalg.norm(sp["quats"], axis=1) - 1).max() < 0.05
     from worker.pipeline import cameras_document
