@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from worker.bench.common import machine_info
 from worker.context import StageContext, write_json
 from worker.datasets import datasets_dir
 
@@ -79,7 +80,7 @@ def run_nerf_bench(out_dir: Path, quick: bool = False, presets: tuple[str, ...] 
             "curve": m["curve"],
         })
     result = {"suite": "nerf", "dataset": "nerf_synthetic_lego" + (" (quick subset)" if quick else ""),
-              "limit_samples_per_second": LIMIT_SAMPLES_PER_S, "machine": _machine(), "runs": rows,
+              "limit_samples_per_second": LIMIT_SAMPLES_PER_S, "machine": machine_info(), "runs": rows,
               "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json(out_dir / "nerf_bench.json", result)
     with (out_dir / "nerf_bench.csv").open("w", newline="") as f:
@@ -96,16 +97,6 @@ def _log(preset: str, kind: str, data: dict) -> None:
     if kind == "progress" and data.get("metrics", {}).get("psnr") is not None:
         print(f"[nerf {preset}] step {data['metrics'].get('step')} psnr {data['metrics']['psnr']:.2f}",
               file=sys.stderr, flush=True)
-
-
-def _machine() -> dict[str, Any]:
-    import platform
-
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = None
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "loadavg": load}
 
 
 def _plot(rows: list[dict], path: Path) -> None:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from worker.bench.common import machine_info
 from worker.datasets import datasets_dir
 
 # ------------------------------------------------------------------------------------------- ground truth
@@ -293,7 +294,7 @@ def _write_results(out_dir: Path, rows: list[dict[str, Any]], quick: bool, threa
     import pycolmap
 
     summary = {"suite": "sfm", "quick": quick, "threads": threads, "pycolmap": pycolmap.__version__,
-               "machine": _machine(), "rows": rows,
+               "machine": machine_info(), "rows": rows,
                "all_targets_met": all(r.get("meets_target", True) for r in rows)}
     (out_dir / "sfm_bench.json").write_text(json.dumps(summary, indent=2, default=_default))
     _write_csv(rows, out_dir / "sfm_bench.csv")
@@ -349,13 +350,6 @@ def _default(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(type(o))
-
-
-def _machine() -> dict[str, Any]:
-    import platform
-
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "load_avg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
 
 
 CSV_FIELDS = ["dataset", "status", "registered", "total", "matcher", "mapper", "mean_reproj_px", "components",
