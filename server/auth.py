@@ -10,6 +10,7 @@ from collections import defaultdict, deque
 from dataclasses import dataclass
 
 from fastapi import Request
+from starlette.concurrency import run_in_threadpool
 from sqlalchemy import select
 
 from server.problems import Problem
@@ -89,8 +90,9 @@ class FailedAuthLimiter:
             self.failures[key].append(time.monotonic())
 
 
-def authenticate(request: Request) -> Principal:
-    """FastAPI dependency: the caller's Principal, or 401 problem."""
+async def authenticate(request: Request) -> Principal:
+    """FastAPI dependency: the caller's Principal, or 401 problem. Async so that a cached token costs no
+    threadpool hop (every API call passes through here); a cache miss reads the database in the pool."""
     state = request.app.state.pf
     client = request.client.host if request.client else "?"
     if state.auth_limiter.blocked(client):
@@ -106,7 +108,7 @@ def authenticate(request: Request) -> Principal:
         raise Problem(401, "Missing bearer token.", "UNAUTHORIZED",
                       "Send 'Authorization: Bearer <token>'; create one with `photofield token create NAME`.",
                       headers={"WWW-Authenticate": "Bearer"})
-    principal = lookup(state.db, secret)
+    principal = _cached(hash_token(secret)) or await run_in_threadpool(lookup, state.db, secret)
     if principal is None:
         state.auth_limiter.fail(client)
         raise Problem(401, "Invalid or revoked token.", "UNAUTHORIZED",
@@ -120,13 +122,20 @@ _cache: dict[str, tuple[float, Principal]] = {}
 _cache_lock = threading.Lock()
 
 
+def _cached(key: str) -> Principal | None:
+    with _cache_lock:
+        hit = _cache.get(key)
+        if hit and time.monotonic() - hit[0] < _CACHE_SECONDS:
+            return hit[1]
+    return None
+
+
 def lookup(db: Database, secret: str) -> Principal | None:
     key = hash_token(secret)
     now = time.monotonic()
-    with _cache_lock:
-        hit = _cache.get(key)
-        if hit and now - hit[0] < _CACHE_SECONDS:
-            return hit[1]
+    hit = _cached(key)
+    if hit:
+        return hit
     principal = _lookup_db(db, key)
     with _cache_lock:
         if principal is None:

@@ -102,7 +102,15 @@ def _start_training(url: str, token: str, datasets: Path) -> str:
         c.post(f"/api/v1/scenes/{scene['id']}/images",
                files=[("files", (p.name, p.read_bytes(), "image/png")) for p in pngs])
         job = c.post(f"/api/v1/scenes/{scene['id']}/jobs", json={"method": "gaussians", "preset": "balanced"})
-        return job.json()["id"]
+        job_id = job.json()["id"]
+        # measure against training itself, not the SfM that precedes it
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline:
+            j = c.get(f"/api/v1/jobs/{job_id}").json()
+            if j["stage"] == "train" or j["state"] not in ("queued", "running"):
+                break
+            time.sleep(1)
+        return job_id
 
 
 def run_load_bench(out: Path, quick: bool = False) -> dict[str, Any]:
@@ -139,12 +147,14 @@ def run_load_bench(out: Path, quick: bool = False) -> dict[str, Any]:
         srv = start_server(data, extra_env=extra, workers=1, fast_leases=False)
         try:
             job_id = _start_training(srv.url, srv.token, datasets)
-            time.sleep(3)
+            with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {srv.token}"}) as c:
+                stage_before = c.get(f"/api/v1/jobs/{job_id}").json()["stage"]
             poll = asyncio.run(_poll_all(srv.url, srv.token, job_id, clients, seconds))
             up = asyncio.run(_uploads(srv.url, srv.token, dtu, uploads))
             with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {srv.token}"}) as c:
-                job_state = c.get(f"/api/v1/jobs/{job_id}").json()["state"]
-            results["shapes"][shape] = {"poll": poll, "uploads": up, "training_job_state": job_state}
+                j = c.get(f"/api/v1/jobs/{job_id}").json()
+            results["shapes"][shape] = {"poll": poll, "uploads": up, "training_job_state": j["state"],
+                                        "training_stage_during_poll": [stage_before, j["stage"]]}
         finally:
             srv.stop()
             shutil.rmtree(tmp, ignore_errors=True)

@@ -93,9 +93,11 @@ def list_jobs(request: Request, scene_id: str | None = None,
 
 
 @router.get("/jobs/{job_id}", responses={401: {}, 404: {}})
-def get_job(job_id: str, request: Request, p: Principal = Depends(authenticate)):
+async def get_job(job_id: str, request: Request, p: Principal = Depends(authenticate)):
+    # The hottest endpoint (clients poll it): one primary-key read done on the event loop (well under a
+    # millisecond; a threadpool hop costs more than the query under CPU contention), and a ready
+    # JSONResponse that skips FastAPI's re-encoding.
     with state(request).db.session() as s:
-        # The hottest endpoint (clients poll it): a ready JSONResponse skips FastAPI's re-encoding.
         return JSONResponse(job_json(owned_job(s, p, job_id)))
 
 
@@ -197,7 +199,8 @@ def job_log(job_id: str, request: Request, p: Principal = Depends(authenticate))
 
 
 @router.get("/jobs/{job_id}/artifacts", tags=["artifacts"], responses={401: {}, 404: {}})
-def list_artifacts(job_id: str, request: Request, p: Principal = Depends(authenticate)):
+async def list_artifacts(job_id: str, request: Request, p: Principal = Depends(authenticate)):
+    # Polled with the job status: two indexed reads on the event loop, as get_job.
     st = state(request)
     with st.db.session() as s:
         owned_job(s, p, job_id)

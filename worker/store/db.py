@@ -27,11 +27,13 @@ class Database:
 
     def __init__(self, url: str):
         self.url = url
-        kwargs: dict = {"future": True, "pool_pre_ping": True}
+        kwargs: dict = {"future": True}
         if url.startswith("sqlite"):
+            # A file has no connection to lose, so no pre-ping round trip per checkout.
             kwargs["connect_args"] = {"timeout": 30, "check_same_thread": False}
         else:
-            kwargs.update(pool_size=10, max_overflow=20)
+            # Pre-ping survives a database restart (tested); recycling bounds idle-connection surprises.
+            kwargs.update(pool_size=10, max_overflow=20, pool_pre_ping=True, pool_recycle=1800)
         self.engine: Engine = create_engine(url, **kwargs)
         if url.startswith("sqlite"):
             event.listen(self.engine, "connect", _sqlite_pragmas)

@@ -173,7 +173,7 @@ export interface paths {
         get?: never;
         put?: never;
         /**
-         * Upload images (many files per request, field `files`; a zip is expanded)
+         * Upload images (many files per request, field `files`; a zip is expanded, a video is sampled into frames)
          * @description Each file is content-sniffed and decoded; the answer says per file whether it was accepted and why not.
          */
         post: operations["uploadImages"];
