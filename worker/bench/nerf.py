@@ -93,6 +93,30 @@ def run_nerf_bench(out_dir: Path, quick: bool = False, presets: tuple[str, ...] 
     return result
 
 
+def mesh_vs_gaussians(mesh_path: Path, splat_ply: Path, min_opacity: float = 0.5) -> dict[str, Any]:
+    """Sanity check of a NeRF mesh against a gaussians job on the same scene (both in the input frame):
+    distances from the opaque gaussians' centres to the nearest mesh surface point, and back from mesh
+    vertices to the nearest centre, relative to the mesh's bounding-box diagonal."""
+    import numpy as np
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from worker.gaussians.export import read_ply
+
+    mesh = trimesh.load(mesh_path, force="mesh")
+    g = read_ply(splat_ply)
+    xyz = np.stack([g["x"], g["y"], g["z"]], 1).astype(np.float64)
+    xyz = xyz[1 / (1 + np.exp(-g["opacity"])) >= min_opacity]
+    surface, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    d_g = cKDTree(surface).query(xyz)[0] / diag
+    d_m = cKDTree(xyz).query(np.asarray(mesh.vertices))[0] / diag
+    return {"mesh": str(mesh_path), "gaussians": str(splat_ply), "mesh_faces": int(len(mesh.faces)),
+            "opaque_gaussians": int(len(xyz)), "bbox_diagonal": diag,
+            "gaussians_to_mesh_median_rel": float(np.median(d_g)), "gaussians_to_mesh_p90_rel": float(np.percentile(d_g, 90)),
+            "mesh_to_gaussians_median_rel": float(np.median(d_m)), "mesh_to_gaussians_p90_rel": float(np.percentile(d_m, 90))}
+
+
 def _log(preset: str, kind: str, data: dict) -> None:
     if kind == "progress" and data.get("metrics", {}).get("psnr") is not None:
         print(f"[nerf {preset}] step {data['metrics'].get('step')} psnr {data['metrics']['psnr']:.2f}",
@@ -124,6 +148,11 @@ def _plot(rows: list[dict], path: Path) -> None:
 
 if __name__ == "__main__":  # python -m worker.bench.nerf OUT [--quick] [preset ...]
     args = sys.argv[1:]
+    if args and args[0] == "--mesh-check":  # python -m worker.bench.nerf --mesh-check MESH SPLAT_PLY OUT_JSON
+        res = mesh_vs_gaussians(Path(args[1]), Path(args[2]))
+        write_json(Path(args[3]), res)
+        print(json.dumps(res, indent=1))
+        raise SystemExit(0)
     quick = "--quick" in args
     args = [a for a in args if a != "--quick"]
     out = Path(args[0]) if args else Path("bench_out/nerf")
