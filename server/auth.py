@@ -10,8 +10,8 @@ from collections import defaultdict, deque
 from dataclasses import dataclass
 
 from fastapi import Request
-from starlette.concurrency import run_in_threadpool
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from server.problems import Problem
 from worker.store import Database, Owner, Token, utcnow

@@ -227,6 +227,35 @@ def test_exports_parse_in_input_frame(trained):
     assert len(pc.vertices) == n
 
 
+def test_spz_export_decodes_to_the_ply_within_quantisation(trained):
+    out, scene, m, _ = trained
+    ply = X.read_ply(out / "exports" / "splat.ply")
+    spz_path = out / "exports" / "scene.spz"
+    raw = spz_path.read_bytes()
+    assert raw[:2] == b"\x1f\x8b" and m["spz_bytes"] == len(raw) < m["model_bytes"] / 4  # gzip, >4x smaller
+    g = X.read_spz(spz_path)
+    n = m["n_gaussians"]
+    xyz = np.stack([ply["x"], ply["y"], ply["z"]], 1)
+    assert g["means"].shape == (n, 3) and np.abs(g["means"] - xyz).max() <= 2.0 ** -11 * max(1, np.abs(xyz).max())
+    sc = np.stack([ply[f"scale_{i}"] for i in range(3)], 1)
+    inside = (sc > -10) & (sc < 5.9)  # the 8-bit log encoding covers [-10, 5.9]
+    assert np.abs(g["scales"] - sc)[inside].max() <= 1 / 32 + 1e-6
+    alpha = 1 / (1 + np.exp(-ply["opacity"]))
+    assert np.abs(1 / (1 + np.exp(-g["opacities"])) - alpha).max() <= 0.5 / 255 + 1e-4
+    q = np.stack([ply[f"rot_{i}"] for i in range(4)], 1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    assert np.abs(np.abs((q * g["quats"]).sum(1)) - 1).max() < 0.02  # same rotation up to sign
+    dc = np.stack([ply[f"f_dc_{i}"] for i in range(3)], 1)
+    ok = np.abs(dc) < 3.3  # the colour byte holds 0.5 ± 0.15·f_dc
+    assert np.abs(g["sh0"][:, 0] - dc)[ok].max() <= 0.5 / (0.15 * 255) + 1e-4
+    k = g["shN"].shape[1]
+    assert k == (len(ply) - 17) // 3
+    if k:
+        rest = np.stack([ply[f"f_rest_{i}"] for i in range(3 * k)], 1).reshape(n, 3, k).transpose(0, 2, 1)
+        small = np.abs(rest) < 0.9
+        assert np.abs(g["shN"] - rest)[small].max() <= 8.5 / 128  # 4-bit buckets of 16/128
+
+
 def test_renderer_reads_latest_checkpoint(trained):
     out, scene, m, _ = trained
     r = open_renderer(out, "cpu")

@@ -171,6 +171,39 @@ def test_video_uses_sequential_matching(tmp_path):
     assert rep["registered"] >= 16 and len(scene.cameras) == rep["registered"]
 
 
+@pytest.mark.slow
+def test_video_loop_closure_pairs_the_ends_of_a_ring(tmp_path):
+    """The temple ring filmed in order: frame 16 looks at the same side as frame 1. Sequential matching
+    with a short overlap never pairs them; the retrieval loop-closure pass must, and every frame registers."""
+    import re
+
+    import av
+    import cv2
+
+    v = tmp_path / "ring.mp4"
+    with av.open(str(v), "w") as out:
+        st = out.add_stream("libx264", rate=4)
+        st.width, st.height = 640, 480
+        st.pix_fmt = "yuv420p"
+        for p in sorted(TEMPLE.glob("*.png")):
+            img = np.ascontiguousarray(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB))
+            for _ in range(2):
+                for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                    out.mux(pkt)
+        for pkt in st.encode():
+            out.mux(pkt)
+    ctx = ctx_for(tmp_path)
+    ing = ingest(v, tmp_path / "ingest", IngestConfig(video_frames=16), ctx)
+    assert ing.kind == "video" and len(ing.images) == 16
+    run_sfm(ing, tmp_path / "sfm", config_from("preview", max_features=2048, sequential_overlap=3), ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    assert rep["matcher"] == "sequential" and rep["matching"]["loop_pairs"] > 0
+    pairs = [line.split() for line in (tmp_path / "sfm" / "pairs_loop.txt").read_text().splitlines() if line]
+    gaps = [abs(int(re.findall(r"\d+", a)[-1]) - int(re.findall(r"\d+", b)[-1])) for a, b in pairs]
+    assert max(gaps) >= 12, gaps  # a pair across the ring's seam
+    assert rep["registered"] == 16
+
+
 def test_cancel_during_features(tmp_path):
     ing = ingest(TEMPLE, tmp_path / "ingest", IngestConfig(), ctx_for(tmp_path))
     ctx = ctx_for(tmp_path, cancel_check=lambda: True)

@@ -110,3 +110,43 @@ def test_serve_killed_mid_training_resumes_from_checkpoint(tmp_path, datasets):
             assert "splat.ply" in names
     finally:
         srv.stop()
+
+
+@pytest.mark.slow
+def test_nerf_job_exports_an_onnx_field_and_a_mesh(live_server, datasets, tmp_path):
+    import numpy as np
+    import onnxruntime as ort
+    import trimesh
+
+    opts = {"max_seconds": 20, "train_scale": 0.25, "eval_max_views": 2, "mesh_resolution": 64,
+            "mesh_faces": 5000, "onnx_render_check": False, "checkpoint_every_seconds": 5}
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {live_server.token}"},
+                      timeout=120) as c:
+        scene_id = lego_scene(c, datasets)
+        job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": "nerf", "preset": "preview",
+                                                             "options": opts})
+        assert job.status_code == 201, job.text
+        assert job.json()["options"]["train_scale"] == 0.25
+        job = wait_job(lambda p: c.get(p), job.json()["id"], timeout=900)
+        assert job["state"] == "succeeded", job
+        m = job["metrics"]
+        assert m["psnr"] > 12 and m["n_params"] > 0 and m["model_bytes"] > 0 and m["samples_per_second"] > 0
+        assert m["onnx_check"]["ok"] and m["onnx_check"]["max_abs_diff_rgb"] <= 1e-4, m["onnx_check"]
+        names = {a["name"] for a in c.get(f"/api/v1/jobs/{job['id']}/artifacts").json()["items"]}
+        assert {"field.onnx", "metrics.json", "cameras.json", "report.json"} <= names
+        onnx_path = tmp_path / "field.onnx"
+        onnx_path.write_bytes(c.get(f"/api/v1/jobs/{job['id']}/artifacts/field.onnx").content)
+        sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+        assert [i.name for i in sess.get_inputs()] == ["positions", "directions"]
+        rng = np.random.default_rng(0)
+        dirs = rng.normal(size=(1000, 3)).astype(np.float32)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        density, rgb = sess.run(None, {"positions": rng.uniform(-1, 1, (1000, 3)).astype(np.float32),
+                                       "directions": dirs})
+        assert density.shape == (1000,) and rgb.shape == (1000, 3)
+        assert (density >= 0).all() and (rgb >= 0).all() and (rgb <= 1).all()
+        assert "mesh.glb" in names, m["mesh"]  # a faint 20 s field still gets a surface (adapted level)
+        glb = tmp_path / "mesh.glb"
+        glb.write_bytes(c.get(f"/api/v1/jobs/{job['id']}/artifacts/mesh.glb").content)
+        mesh = trimesh.load(glb, force="mesh")
+        assert len(mesh.faces) > 0 and m["mesh"]["faces"] > 0

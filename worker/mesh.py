@@ -115,6 +115,11 @@ def extract_mesh(density_fn: DensityFn, bounds_min: Sequence[float], bounds_max:
     vol = sample_grid(density_fn, lo, hi, resolution)
     t_grid = time.perf_counter() - t0
     stats: dict[str, Any] = {"resolution": resolution, "threshold": threshold, "grid_seconds": t_grid}
+    if vol.max() <= threshold and vol.max() > vol.min():
+        # A faint field (short training) never reaches the configured level: take the surface at a
+        # quarter of its peak density instead of answering with no mesh, and say so.
+        threshold = float(vol.min() + 0.25 * (vol.max() - vol.min()))
+        stats.update(threshold=threshold, threshold_adapted=True)
     if not (vol.max() > threshold > vol.min()):
         stats.update(faces=0, vertices=0, seconds=time.perf_counter() - t0, empty=True)
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64)), stats

@@ -1,4 +1,5 @@
-"""Exports: INRIA-layout binary splat.ply, antimatter15 scene.splat (32-byte rows), cameras.json.
+"""Exports: INRIA-layout binary splat.ply, antimatter15 scene.splat (32-byte rows), Niantic scene.spz
+(version 2, gzip; about 10× smaller than the PLY), cameras.json.
 
 Everything is written in the input frame: `to_input` is a similarity (s·R, t) applied to positions, scales
 (log + log s), rotations (R·q) and camera poses. Degree-1 SH is rotated with R; higher bands are kept as is
@@ -138,8 +139,90 @@ def read_splat(path: Path) -> dict[str, np.ndarray]:
             "quats": (raw["rot"].astype(np.float32) - 128) / 128}
 
 
+SPZ_MAGIC = 0x5053474E  # "NGSP"
+SPZ_COLOR_SCALE = 0.15  # DC coefficients are stored as 0.5 + 0.15·f_dc (room for out-of-range base colours)
+
+
+def write_spz(path: Path, g: dict[str, np.ndarray]) -> int:
+    """Niantic .spz version 2: a gzipped 16-byte header, then per attribute for all gaussians: positions
+    (24-bit fixed point), alphas, colours (DC), log-scales, rotations (x, y, z of the w ≥ 0 unit quaternion),
+    higher SH bands (coefficient-major, 5 bits for band 1 and 4 for the rest, as the reference packer).
+    Coordinates are written as they are (the input frame, like splat.ply): no axis conversion."""
+    import gzip
+    import struct
+
+    n = g["means"].shape[0]
+    shN = g["shN"].astype(np.float32)
+    k = shN.shape[1]
+    degree = {0: 0, 3: 1, 8: 2, 15: 3}[k]
+    extent = float(np.abs(g["means"]).max()) if n else 0.0
+    frac = int(np.clip(23 - np.ceil(np.log2(extent + 1.0)), 0, 12))  # 24-bit signed range must hold the scene
+
+    def u8(x: np.ndarray) -> np.ndarray:
+        return np.clip(np.round(x), 0, 255).astype(np.uint8)
+
+    fixed = np.round(g["means"].astype(np.float64) * (1 << frac)).astype(np.int64).reshape(-1)
+    pos = np.stack([fixed & 0xFF, (fixed >> 8) & 0xFF, (fixed >> 16) & 0xFF], axis=1).astype(np.uint8)
+    alphas = u8(255.0 / (1.0 + np.exp(-g["opacities"].reshape(n).astype(np.float64))))
+    colors = u8(g["sh0"].reshape(n, 3) * (SPZ_COLOR_SCALE * 255.0) + 127.5)
+    scales = u8((g["scales"].astype(np.float64) + 10.0) * 16.0)
+    q = g["quats"].astype(np.float64)
+    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    q = np.where(q[:, :1] < 0, -q, q)  # w >= 0, so w is implied by x, y, z
+    rots = u8(q[:, 1:] * 127.5 + 127.5)
+    sh = np.zeros((n, k, 3), np.uint8)
+    if k:
+        qs = np.round(shN * 128.0 + 128.0)
+        for lo, hi, bucket in ((0, min(3, k), 8), (3, k, 16)):
+            if hi > lo:
+                b = qs[:, lo:hi]
+                sh[:, lo:hi] = np.clip((b + bucket // 2) // bucket * bucket, 0, 255).astype(np.uint8)
+    body = b"".join([struct.pack("<IIIBBBB", SPZ_MAGIC, 2, n, degree, frac, 0, 0), pos.tobytes(),
+                     alphas.tobytes(), colors.tobytes(), scales.tobytes(), rots.tobytes(), sh.tobytes()])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(gzip.compress(body, compresslevel=6, mtime=0))
+    tmp.replace(path)
+    return path.stat().st_size
+
+
+def read_spz(path: Path) -> dict[str, np.ndarray]:
+    """Decodes a version-2 .spz into the trainer's parameterisation (means, log-scales, wxyz quats,
+    opacity logits, sh0 [N,1,3], shN [N,K,3])."""
+    import gzip
+    import struct
+
+    raw = gzip.decompress(Path(path).read_bytes())
+    magic, version, n, degree, frac, _flags, _ = struct.unpack_from("<IIIBBBB", raw)
+    if magic != SPZ_MAGIC or version != 2:
+        raise ValueError(f"not a version-2 .spz (magic {magic:#x}, version {version})")
+    k = {0: 0, 1: 3, 2: 8, 3: 15}[degree]
+    off = 16
+
+    def take(count: int) -> np.ndarray:
+        nonlocal off
+        a = np.frombuffer(raw, np.uint8, count, off)
+        off += count
+        return a
+
+    p = take(n * 9).reshape(-1, 3).astype(np.int64)
+    fixed = p[:, 0] | (p[:, 1] << 8) | (p[:, 2] << 16)
+    fixed = np.where(fixed & 0x800000, fixed - (1 << 24), fixed)
+    means = (fixed.astype(np.float64) / (1 << frac)).reshape(n, 3).astype(np.float32)
+    a = take(n).astype(np.float64) / 255.0
+    opac = np.log(np.clip(a, 1e-6, 1 - 1e-6) / np.clip(1 - a, 1e-6, 1)).astype(np.float32)
+    sh0 = ((take(n * 3).reshape(n, 1, 3) / 255.0 - 0.5) / SPZ_COLOR_SCALE).astype(np.float32)
+    scales = (take(n * 3).reshape(n, 3) / 16.0 - 10.0).astype(np.float32)
+    xyz = take(n * 3).reshape(n, 3) / 127.5 - 1.0
+    w = np.sqrt(np.clip(1.0 - (xyz ** 2).sum(1, keepdims=True), 0.0, 1.0))
+    quats = np.concatenate([w, xyz], axis=1).astype(np.float32)
+    shN = ((take(n * k * 3).reshape(n, k, 3).astype(np.float32) - 128.0) / 128.0)
+    return {"means": means, "scales": scales, "quats": quats, "opacities": opac, "sh0": sh0, "shN": shN}
+
+
 def export_all(out_dir: Path, g: dict[str, np.ndarray], scene: Any) -> dict[str, int]:
     ex = out_dir / "exports"
     gi = to_input_frame(g, scene.to_input)
-    sizes = {"splat.ply": write_ply(ex / "splat.ply", gi), "scene.splat": write_splat(ex / "scene.splat", gi)}
+    sizes = {"splat.ply": write_ply(ex / "splat.ply", gi), "scene.splat": write_splat(ex / "scene.splat", gi),
+             "scene.spz": write_spz(ex / "scene.spz", gi)}
     return sizes  # cameras.json is the pipeline's (one writer for every method)

@@ -629,7 +629,7 @@ class Trainer:
             # how much of the machine the run actually got when other processes share it
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget,
-            "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"],
+            "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,
             "sh_degree": final_deg, "threads": self.threads,
