@@ -227,6 +227,22 @@ def test_exports_parse_in_input_frame(trained):
     assert len(pc.vertices) == n
 
 
+def test_tsdf_mesh_lies_on_the_gaussians_in_the_input_frame(trained):
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    out, scene, m, _ = trained
+    assert m["mesh"]["method"] == "tsdf" and m["mesh"]["faces"] > 0, m["mesh"]
+    mesh = trimesh.load(out / "exports" / "mesh.glb", force="mesh")
+    assert len(mesh.faces) > 0 and (out / "exports" / "mesh.ply").stat().st_size > 0
+    ply = X.read_ply(out / "exports" / "splat.ply")
+    xyz = np.stack([ply["x"], ply["y"], ply["z"]], 1)[1 / (1 + np.exp(-ply["opacity"])) > 0.5]
+    diag = float(np.linalg.norm(xyz.max(0) - xyz.min(0)))
+    d = cKDTree(xyz).query(np.asarray(mesh.vertices))[0]
+    assert np.median(d) < 0.05 * diag  # the surface is where the opaque gaussians are (same frame)
+    assert np.asarray(mesh.visual.vertex_colors).shape[0] == len(mesh.vertices)
+
+
 def test_spz_export_decodes_to_the_ply_within_quantisation(trained):
     out, scene, m, _ = trained
     ply = X.read_ply(out / "exports" / "splat.ply")

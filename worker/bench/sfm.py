@@ -208,8 +208,11 @@ def _meets(row: dict[str, Any], target: dict[str, Any]) -> bool:
 # ----------------------------------------------------------------------------------------- COLMAP CLI
 
 
-def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float = 1800) -> dict[str, Any]:
-    """COLMAP's `automatic_reconstructor` on the same images (when the `colmap` binary is installed)."""
+def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float | None = None) -> dict[str, Any]:
+    """COLMAP's `automatic_reconstructor` on the same images (when the `colmap` binary is installed; Debian's
+    package is `colmap`). Killed after `timeout` s (PHOTOFIELD_COLMAP_TIMEOUT, default 1800)."""
+    if timeout is None:
+        timeout = float(os.environ.get("PHOTOFIELD_COLMAP_TIMEOUT", 1800))
     exe = shutil.which("colmap")
     if exe is None:
         return {"status": "not installed"}
@@ -226,12 +229,17 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         status = "ok" if p.returncode == 0 else f"exit {p.returncode}"
+        # COLMAP exits 0 even when the mapper gives up: keep its verdict lines for the report
+        said = [ln.strip() for ln in (p.stdout + p.stderr).splitlines()
+                if "=>" in ln and ("No good" in ln or "failed" in ln.lower()) or ln.startswith("ERROR")]
     except subprocess.TimeoutExpired:
         status = "timeout"
+        said = []
     wall = time.perf_counter() - t0
     c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     res: dict[str, Any] = {"status": status, "wall_s": round(wall, 2), "registered": 0,
-                           "cpu_s": round(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime, 2)}
+                           "cpu_s": round(c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime, 2),
+                           "messages": sorted(set(said))[:5]}
     import pycolmap
 
     best = None
@@ -254,7 +262,7 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
             g = compare_to_gt(est, case["gt"]())
             res["rot_err_median_deg"] = g.get("rot_err_median_deg")
             res["centre_err_median_rel"] = g.get("centre_err_median_rel")
-    shutil.rmtree(ws / "database.db", ignore_errors=True)
+    (ws / "database.db").unlink(missing_ok=True)
     return res
 
 

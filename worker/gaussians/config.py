@@ -55,6 +55,10 @@ class GaussiansConfig:
     plateau_patience: int = 3
     checkpoint_seconds: float = 60.0
     min_psnr: float = 20.0  # LOW_QUALITY warning below this held-out PSNR
+    # mesh: TSDF fusion of depth rendered from the gaussians (worker/gaussians/tsdf.py)
+    export_mesh: bool = True
+    mesh_resolution: int = 192
+    mesh_views: int = 48
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | torch (reference; slow)
 
@@ -68,7 +72,7 @@ PRESETS: dict[str, GaussiansConfig] = {
         preset="preview", max_seconds=80.0, budget_factor=3.0, min_budget=15_000, max_budget=40_000,
         init_random=6_000, sh_degree=1, sh_up_fracs=(0.4,), res_schedule=((0.0, 0.25), (0.12, 0.5), (0.65, 1.0)),
         densify_every=50, densify_from_step=50, densify_until_frac=0.6, eval_points=6, checkpoint_seconds=30.0,
-        ssim_weight=0.0, min_psnr=18.0),
+        ssim_weight=0.0, min_psnr=18.0, mesh_resolution=128, mesh_views=32),
     # ~10 min
     "balanced": GaussiansConfig(
         preset="balanced", max_seconds=540.0, init_random=10_000, res_schedule=((0.0, 0.25), (0.05, 0.5), (0.45, 1.0)),
@@ -103,6 +107,10 @@ OPTIONS: list[dict[str, Any]] = [
      "help": "Longest image side in pixels for training and evaluation (0 = input resolution)."},
     {"name": "checkpoint_seconds", "type": "float", "default": None, "min": 1, "max": 3600, "choices": None,
      "help": "Seconds between checkpoints (a job resumes from the last one after a crash)."},
+    {"name": "export_mesh", "type": "bool", "default": True, "min": None, "max": None, "choices": None,
+     "help": "Also export exports/mesh.glb and mesh.ply (TSDF fusion of depth rendered from the gaussians)."},
+    {"name": "mesh_resolution", "type": "int", "default": None, "min": 32, "max": 1024, "choices": None,
+     "help": "Voxels along the longest side of the mesh's TSDF volume."},
     {"name": "seed", "type": "int", "default": 0, "min": 0, "max": 2**31 - 1, "choices": None,
      "help": "Random seed."},
     {"name": "device", "type": "choice", "default": "auto", "choices": ["auto", "cpu", "cuda"], "min": None,
@@ -125,7 +133,7 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
             continue
         cur = getattr(cfg, k)
         if isinstance(cur, bool):
-            v = bool(v)
+            v = v.strip().lower() in ("1", "true", "yes", "on") if isinstance(v, str) else bool(v)
         elif isinstance(cur, int):
             v = int(v)
         elif isinstance(cur, float):

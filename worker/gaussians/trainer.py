@@ -617,6 +617,17 @@ class Trainer:
             sizes = gexport.export_all(out, model_arrays(self.params), scene)
         except Exception as e:  # pragma: no cover
             raise PipelineError("EXPORT_FAILED", f"export failed: {e}") from e
+        mesh_stats = None
+        if cfg.export_mesh:
+            from worker.gaussians.tsdf import TsdfConfig, export_tsdf_mesh
+
+            self.ctx.progress(1.0, "extracting mesh")
+            try:
+                mesh_stats = export_tsdf_mesh(
+                    self.params, self.views.cams, np.asarray(scene.to_input), out / "exports",
+                    TsdfConfig(resolution=cfg.mesh_resolution, views=cfg.mesh_views), self.backend, final_deg)
+            except Exception as e:  # a mesh is a bonus: the splats are the result
+                self.ctx.warn(Warning_("EXPORT_FAILED", f"mesh extraction failed: {e!r}", severity="info"))
         prof = dict(self.timer.total)
         steps = max(1, self.steps_here)
         per_step = {k: v / steps * 1000 for k, v in prof.items()
@@ -637,6 +648,8 @@ class Trainer:
             "profile_seconds": {k: round(v, 3) for k, v in sorted(prof.items())},
             "config": cfg.to_dict(),
         }
+        if mesh_stats is not None:
+            metrics["mesh"] = mesh_stats
         if self.resumed_from is not None:
             metrics["resumed_from_step"] = self.resumed_from
         if ev["psnr"] is not None and ev["psnr"] < cfg.min_psnr:
