@@ -68,12 +68,14 @@ class StageContext:
         if self.on_event is not None:
             self.on_event(kind, data)
 
-    def check_cancel(self) -> None:
-        """Cooperative stop point: raises Canceled when the job was canceled. Cheap to call often."""
+    def check_cancel(self, force: bool = False) -> None:
+        """Cooperative stop point: raises Canceled when the job was canceled. Cheap to call often (polls
+        at most every 0.5 s); force=True always polls (at stage boundaries, so that a cancel that arrived
+        during a step is not answered with that step's failure)."""
         if self.cancel_check is None:
             return
         now = time.monotonic()
-        if now - self._last_cancel_poll < 0.5:
+        if not force and now - self._last_cancel_poll < 0.5:
             return
         self._last_cancel_poll = now
         if self.cancel_check():

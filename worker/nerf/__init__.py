@@ -120,7 +120,7 @@ _RANGES = {
     "base_resolution": (2, 128), "max_resolution": (0, 8192), "resolution_factor": (0.25, 8.0),
     "hidden": (16, 256), "color_layers": (1, 2), "occupancy_resolution": (16, 256), "occupancy_update_every": (1, 1000),
     "steps_per_diagonal": (64, 4096), "samples_per_step": (1024, 1 << 22), "lr": (1e-5, 1.0),
-    "train_scale": (0.05, 1.0), "eval_every_seconds": (1, 3600), "checkpoint_every_seconds": (1, 3600), "eval_max_views": (0, 100_000),
+    "train_scale": (0.05, 1.0), "eval_every_seconds": (1, 3600), "checkpoint_every_seconds": (0, 1e7), "eval_max_views": (0, 100_000),
     "mesh_resolution": (32, 1024), "mesh_threshold": (0.0, 1e4), "mesh_faces": (100, 10_000_000),
     "seed": (0, 2**31 - 1),
 }

@@ -409,6 +409,7 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
             ctx.progress(0.5 + 0.15 * k, f"mapping ({mapper})")
             recs = stage(f"mapping_{mapper}", lambda m=mapper: map_sparse(
                 db, image_root, out_dir / "mapping" / m, m, config, ctx, threads, refine_pp))
+            ctx.check_cancel(force=True)
             comp = [_rec_summary(r) for r in recs]
             attempts.append({"mapper": mapper, "components": comp,
                              "registered": comp[0]["registered"] if comp else 0})
