@@ -275,8 +275,12 @@ def run_sfm_bench(out_dir: Path, quick: bool = False, colmap: bool | None = None
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cases = _cases(quick)
-    if datasets:
-        cases = [c for c in _cases(False) if c["name"] in datasets]
+    if datasets:  # in the order given
+        by_name = {c["name"]: c for c in _cases(False)}
+        unknown = [d for d in datasets if d not in by_name]
+        if unknown:
+            raise ValueError(f"unknown datasets {unknown}; known: {', '.join(by_name)}")
+        cases = [by_name[d] for d in datasets]
     threads = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
     if os.environ.get("PHOTOFIELD_THREADS"):
         threads = max(1, min(threads, int(os.environ["PHOTOFIELD_THREADS"])))
