@@ -32,6 +32,14 @@ def lego_scene(c: httpx.Client, datasets) -> str:
     return scene["id"]
 
 
+def run_job(c: httpx.Client, scene_id: str, method: str, options: dict, timeout: float = 600) -> dict:
+    """Create a preview job and follow it to its end; returns the final job."""
+    job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": method, "preset": "preview", "options": options})
+    assert job.status_code == 201, job.text
+    assert job.json()["options"] == {**job.json()["options"], **options}  # the options were kept as sent
+    return wait_job(lambda p: c.get(p), job.json()["id"], timeout=timeout)
+
+
 async def stream_one_frame(url: str, token: str, job_id: str, pose: list[float]) -> tuple[dict, bytes]:
     import websockets
 
@@ -55,10 +63,7 @@ def test_gaussians_job_with_known_poses_streams_and_exports(live_server, dataset
     with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {live_server.token}"},
                       timeout=120) as c:
         scene_id = lego_scene(c, datasets)
-        job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": "gaussians", "preset": "preview",
-                                                             "options": FAST})
-        assert job.status_code == 201, job.text
-        job = wait_job(lambda p: c.get(p), job.json()["id"], timeout=600)
+        job = run_job(c, scene_id, "gaussians", FAST)
         assert job["state"] == "succeeded", job
         m = job["metrics"]
         assert 0 < m["psnr"] < 100 and m["n_gaussians"] > 0 and m["model_bytes"] > 0 and m["train_seconds"] > 0
@@ -123,11 +128,7 @@ def test_nerf_job_exports_an_onnx_field_and_a_mesh(live_server, datasets, tmp_pa
     with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {live_server.token}"},
                       timeout=120) as c:
         scene_id = lego_scene(c, datasets)
-        job = c.post(f"/api/v1/scenes/{scene_id}/jobs", json={"method": "nerf", "preset": "preview",
-                                                             "options": opts})
-        assert job.status_code == 201, job.text
-        assert job.json()["options"]["train_scale"] == 0.25
-        job = wait_job(lambda p: c.get(p), job.json()["id"], timeout=900)
+        job = run_job(c, scene_id, "nerf", opts, timeout=900)
         assert job["state"] == "succeeded", job
         m = job["metrics"]
         assert m["psnr"] > 12 and m["n_params"] > 0 and m["model_bytes"] > 0 and m["samples_per_second"] > 0

@@ -242,6 +242,17 @@ def rasterize(means2d, conics, colors, opacities, depths, extents, background, w
     raise ValueError(f"rasterize: unknown backend {backend}")
 
 
+def view_colors(params: dict[str, torch.Tensor], cam: CamT, sh_degree: int) -> torch.Tensor:
+    """Per-gaussian RGB seen from `cam` (SH up to sh_degree, +0.5 offset, clamped at 0) [N,3]."""
+    if sh_degree > 0:
+        sh = torch.cat([params["sh0"], params["shN"][:, : (sh_degree + 1) ** 2 - 1]], dim=1)
+        dirs = params["means"].detach() - cam.campos[None]
+        colors = eval_sh(sh_degree, sh, dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-9))
+    else:
+        colors = SH_C0 * params["sh0"][:, 0]
+    return (colors + 0.5).clamp_min(0.0)
+
+
 def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background: torch.Tensor,
            sh_degree: int, timer: Any = None) -> tuple[torch.Tensor, dict[str, Any]]:
     """Render the model `params` (means, log scales, quats, opacity logits, sh0 [N,1,3], shN [N,K,3])."""
@@ -260,14 +271,7 @@ def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background:
         means2d, conics, depths, extents = project(params["means"], params["quats"], scales, opac, cam,
                                                    near=NEAR, blur=BLUR)
         visible = (extents[:, 0] > 0)
-        if sh_degree > 0:
-            sh = torch.cat([params["sh0"], params["shN"][:, : (sh_degree + 1) ** 2 - 1]], dim=1)
-            dirs = params["means"].detach() - cam.campos[None]
-            dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            colors = eval_sh(sh_degree, sh, dirs)
-        else:
-            colors = SH_C0 * params["sh0"][:, 0]
-        colors = (colors + 0.5).clamp_min(0.0)
+        colors = view_colors(params, cam, sh_degree)
     if means2d.requires_grad:
         means2d.retain_grad()
     stats = {}

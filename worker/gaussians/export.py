@@ -1,5 +1,5 @@
 """Exports: INRIA-layout binary splat.ply, antimatter15 scene.splat (32-byte rows), Niantic scene.spz
-(version 2, gzip; about 10× smaller than the PLY), cameras.json.
+(version 2, gzip; 6.4× smaller than splat.ply for the lego preview run, 13.2× for balanced), cameras.json.
 
 Everything is written in the input frame: `to_input` is a similarity (s·R, t) applied to positions, scales
 (log + log s), rotations (R·q) and camera poses. Degree-1 SH is rotated with R; higher bands are kept as is

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worker.gaussians.backends import SH_C0, CamT, eval_sh, project, rasterize
+from worker.gaussians.backends import CamT, project, rasterize, view_colors
 from worker.scene import Camera
 
 
@@ -41,13 +41,7 @@ def render_depth(params: dict[str, torch.Tensor], cam: Camera, backend: str = "c
         zero = torch.zeros(3)
         dz = torch.stack([depths, torch.ones_like(depths), torch.zeros_like(depths)], 1).contiguous()
         acc = rasterize(means2d, conics, dz, opac, depths, extents, zero, ct.width, ct.height, backend)
-        if sh_degree > 0:
-            sh = torch.cat([params["sh0"], params["shN"][:, : (sh_degree + 1) ** 2 - 1]], dim=1)
-            dirs = params["means"] - ct.campos[None]
-            colors = eval_sh(sh_degree, sh, dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-9))
-        else:
-            colors = SH_C0 * params["sh0"][:, 0]
-        colors = (colors + 0.5).clamp(0.0, 1.0).contiguous()
+        colors = view_colors(params, ct, sh_degree).clamp_max(1.0).contiguous()
         rgb = rasterize(means2d, conics, colors, opac, depths, extents, zero, ct.width, ct.height, backend)
     alpha = acc[..., 1].numpy()
     depth = acc[..., 0].numpy() / np.maximum(alpha, 1e-6)
@@ -109,10 +103,9 @@ def export_tsdf_mesh(params: dict[str, torch.Tensor], train_cams: list[Camera], 
 
     cfg = cfg or TsdfConfig()
     t0 = time.perf_counter()
-    if backend == "cuda":  # the depth renders use the CPU rasterizer
-        params = {k: v.detach().cpu() for k, v in params.items()}
-        backend = "cpu"
-    params = {k: v.detach() for k, v in params.items()}
+    # the depth renders use the CPU rasterizer (also after CUDA training)
+    params = {k: v.detach().cpu() for k, v in params.items()}
+    backend = "cpu" if backend == "cuda" else backend
     step = max(1, len(train_cams) // cfg.views)
     cams = []
     for c in train_cams[::step][: cfg.views]:
