@@ -157,9 +157,14 @@ def reconstruct(input: Path = typer.Argument(..., help="Folder of images, zip, v
 @app.command()
 def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | speed-accuracy | stability | size | "
                                                   "load | stream"),
-          out: Path = typer.Option(Path("out/bench"), "--out"), quick: bool = False):
-    """Benchmarks: write JSON, CSV and PNG charts under --out."""
+          out: Path = typer.Option(Path("out/bench"), "--out"), quick: bool = False,
+          datasets: str = typer.Option("", help="speed-accuracy, size: comma list of datasets (default all)"),
+          methods: str = typer.Option("", help="speed-accuracy, stability, size: comma list of methods"),
+          presets: str = typer.Option("", help="speed-accuracy: comma list of presets")):
+    """Benchmarks: write JSON, CSV and PNG charts under --out. The multi-run suites resume: a run already
+    finished under --out is reused, so a grid can be completed in parts with the filters."""
     import importlib
+    import inspect
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     module_name = {"speed-accuracy": "speed_accuracy"}.get(suite, suite)
@@ -173,7 +178,17 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
             raise typer.Exit(2) from None
     fn = getattr(mod, f"run_{module_name}_bench")
     out.mkdir(parents=True, exist_ok=True)
-    result = fn(out, quick=quick)
+    filters = {k: v for k, v in (("datasets", datasets), ("methods", methods), ("presets", presets)) if v}
+    accepted = inspect.signature(fn).parameters
+    bad = [k for k in filters if k not in accepted]
+    if bad:
+        typer.echo(f"error: suite {suite!r} takes no --{', --'.join(bad)}", err=True)
+        raise typer.Exit(2)
+    try:
+        result = fn(out, quick=quick, **filters)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     typer.echo(json.dumps(result, indent=1, default=str)[:4000])
 
 

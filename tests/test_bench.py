@@ -5,6 +5,7 @@ import csv
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,3 +36,42 @@ def test_pareto_front_keeps_only_undominated_points():
     from worker.bench.speed_accuracy import pareto
 
     assert pareto([(10, 20.0), (5, 22.0), (30, 25.0), (40, 24.0), (20, 21.0)]) == [(5, 22.0), (30, 25.0)]
+
+
+def _row(preset, psnr, mb, s, status="succeeded"):
+    return {"dataset": "d", "method": "gaussians", "preset": preset, "status": status, "psnr": psnr,
+            "model_bytes": mb * 1e6, "train_seconds": s, "stopped_because": "plateau" if preset == "auto" else "budget"}
+
+
+def test_auto_targets_compare_against_the_best_fixed_preset():
+    from worker.bench.speed_accuracy import auto_targets
+
+    rows = [_row("preview", 28.0, 10, 80), _row("balanced", 32.5, 36, 540), _row("quality", 33.0, 90, 1800),
+            _row("auto", 32.8, 29, 850)]
+    (t,) = auto_targets(rows)
+    assert t["best_fixed"] == "quality" and t["psnr_delta_db"] == -0.2 and t["complete"]
+    assert t["holds"] and t["bytes_ratio"] == round(29 / 90, 3) and t["time_ratio"] == round(850 / 1800, 3)
+    # 0.4 dB short of the best, or a third of the bytes exceeded: the target does not hold
+    assert not auto_targets(rows[:3] + [_row("auto", 32.6, 29, 850)])[0]["holds"]
+    assert not auto_targets(rows[:3] + [_row("auto", 33.1, 31, 850)])[0]["holds"]
+    # a failed fixed run is not the best; no auto run, no verdict
+    (t,) = auto_targets(rows[:2] + [_row("quality", None, 0, 0, "failed"), _row("auto", 32.4, 10, 200)])
+    assert t["best_fixed"] == "balanced" and not t["complete"] and t["holds"]
+    assert auto_targets(rows[:3]) == []
+
+
+def test_a_finished_run_is_reused_only_for_the_same_request(tmp_path):
+    from worker.bench.common import finished_run, run_reconstruct
+
+    report = {"status": "succeeded", "method": "gaussians", "preset": "preview", "options": {"max_seconds": 5},
+              "seed": 0, "wall_seconds": 12.5}
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"psnr": 25.0}))
+    run = run_reconstruct(Path("/nonexistent"), tmp_path, "gaussians", "preview", {"max_seconds": 5})
+    assert run["reused"] and run["metrics"]["psnr"] == 25.0 and run["wall_seconds"] == 12.5
+    assert finished_run(tmp_path, "gaussians", "preview", {"max_seconds": 6}, 0) is None
+    assert finished_run(tmp_path, "gaussians", "preview", {"max_seconds": 5}, 1) is None
+    assert finished_run(tmp_path, "nerf", "preview", {"max_seconds": 5}, 0) is None
+    (tmp_path / "report.json").write_text(json.dumps({**report, "status": "running"}))  # killed mid-run: rerun
+    assert finished_run(tmp_path, "gaussians", "preview", {"max_seconds": 5}, 0) is None

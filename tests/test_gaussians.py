@@ -181,6 +181,8 @@ def test_short_train_improves_and_writes_outputs(trained):
     assert (out / "model" / "ckpt.pt").exists()
     assert any(k == "progress" and "n_gaussians" in d["metrics"] for k, d in events)
     assert 0 < m["n_gaussians"] <= FAST["max_gaussians"]
+    assert m["sizing"] == {"from": "max_gaussians", "budget": FAST["max_gaussians"]}
+    assert m["growth"]["rule"] == "schedule" and m["growth"]["stopped"] == "schedule"
     assert m["profile_ms_per_step"]["raster_bwd_kernel"] > 0
 
 
@@ -310,6 +312,36 @@ def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
     b = torch.load(run / "model" / "ckpt.pt", weights_only=False)["params"]
     for k in a:
         assert a[k].shape == b[k].shape and torch.allclose(a[k], b[k], atol=1e-6), k
+
+
+def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp_path, datasets):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)  # known poses, no points: sized from pixels
+    cfg = make_config("auto", {"init_random": 500, "min_budget": 1000})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    px = scene.train[0].width * scene.train[0].height
+    assert tr.sizing["from"] == "pixels_per_view" and tr.budget == max(1000, int(cfg.budget_per_pixel * px))
+    tr.fresh()
+    t_full = cfg.res_schedule[-1][0] * cfg.max_seconds + 1  # past the switch to full resolution
+    f = (t_full + 30) / cfg.max_seconds
+    assert f < cfg.densify_until_frac
+    # a round at quarter resolution that gained nothing does not count
+    tr.curve = [{"t": 1.0, "psnr": 20.0, "n_gaussians": 300}, {"t": 2.0, "psnr": 20.0, "n_gaussians": 400}]
+    tr._gate_growth(f)
+    assert tr.growth["stopped"] is None
+    # at full resolution, a round that gained well keeps growing...
+    tr.curve += [{"t": t_full, "psnr": 25.0, "n_gaussians": 450}, {"t": t_full + 30, "psnr": 26.0, "n_gaussians": 480}]
+    tr._gate_growth(f)
+    assert tr.growth["stopped"] is None and tr.budget > tr.n
+    assert not tr._plateau(f)  # still growing: no early stop yet
+    # ...and one that gained < grow_min_db freezes the count where it is
+    tr.curve.append({"t": t_full + 60, "psnr": 26.0 + cfg.grow_min_db / 2, "n_gaussians": 500})
+    tr._gate_growth(f + 30 / cfg.max_seconds)
+    assert tr.growth["stopped"] == "psnr" and tr.budget == tr.n and tr.growth["gain_db"] < cfg.grow_min_db
+    # the plateau check is live from then on (three more evaluations with no gain stop the run)
+    tr.curve += [{"t": t_full + 60 + 30 * i, "psnr": 26.05, "n_gaussians": 500} for i in range(1, 4)]
+    assert tr._plateau(f + 120 / cfg.max_seconds)
 
 
 def test_nan_loss_raises_training_diverged(tmp_path, datasets, ext):

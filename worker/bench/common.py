@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 COLUMNS = ["suite", "dataset", "method", "preset", "condition", "seed", "status", "error_code", "train_seconds",
-           "psnr", "ssim", "peak_rss_bytes", "model_bytes", "primitives", "stopped_because", "wall_seconds"]
+           "psnr", "ssim", "peak_rss_bytes", "model_bytes", "primitives", "stopped_because", "wall_seconds", "fallback"]
 
 
 def machine_info() -> dict[str, Any]:
@@ -77,13 +77,32 @@ def _child(kw: dict[str, Any], q) -> None:
     q.put("done")
 
 
+def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, seed: int) -> dict | None:
+    """A run already in out_dir with the same request (a suite resumes where it stopped; results are
+    committed, so a suite can be completed over several sessions). None when it must run."""
+    report, metrics = _read(out_dir / "report.json"), _read(out_dir / "eval" / "metrics.json")
+    if not report or report.get("status") not in ("succeeded", "failed"):
+        return None
+    same = (report.get("method"), report.get("preset"), report.get("options") or {}, report.get("seed", 0)) == \
+        (method, preset, dict(options or {}), seed)
+    if not same or (report["status"] == "succeeded" and not metrics):
+        return None
+    return {"report": report, "metrics": metrics or {}, "wall_seconds": report.get("wall_seconds"), "reused": True}
+
+
 def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, options: dict | None = None,
-                    eval_split: str = "auto", seed: int = 0, timeout: float = 7200) -> dict[str, Any]:
-    """One reconstruction in its own process. Returns its report.json and eval/metrics.json merged."""
+                    eval_split: str = "auto", seed: int = 0, timeout: float = 7200, sfm_cache: Path | None = None,
+                    reuse: bool = True) -> dict[str, Any]:
+    """One reconstruction in its own process. Returns its report.json and eval/metrics.json merged.
+
+    reuse: return a finished run of the same request found in out_dir instead of running it again.
+    sfm_cache: a folder shared by the runs of one dataset, so every preset trains on the same cameras."""
+    if reuse and (done := finished_run(Path(out_dir), method, preset, options, seed)):
+        return done
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     kw = {"input_path": Path(input_path), "out_dir": Path(out_dir), "method": method, "preset": preset,
-          "options": dict(options or {}), "eval_split": eval_split, "seed": seed}
+          "options": dict(options or {}), "eval_split": eval_split, "seed": seed, "sfm_cache": sfm_cache}
     t0 = time.perf_counter()
     p = ctx.Process(target=_child, args=(kw, q))
     p.start()
@@ -93,6 +112,9 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
         p.join()
     wall = time.perf_counter() - t0
     report = _read(out_dir / "report.json") or {"status": "failed", "error": {"code": "TIMEOUT"}}
+    if report.get("status") in ("succeeded", "failed"):  # the run's wall time, kept for a later resume
+        report["wall_seconds"] = wall
+        (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
 
@@ -104,6 +126,14 @@ def _read(p: Path) -> dict | None:
         return None
 
 
+def fallback_of(report: dict[str, Any]) -> str | None:
+    """Which fallback ran, if any: SfM's second mapper after the first one placed too few images."""
+    attempts = (report.get("sfm") or {}).get("mapping") or []
+    if len(attempts) > 1:
+        return f"sfm mapper {attempts[0]['mapper']} -> {attempts[-1]['mapper']} (kept {report['sfm'].get('mapper')})"
+    return None
+
+
 def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
     rep, m = run["report"], run["metrics"]
     err = rep.get("error") or {}
@@ -112,7 +142,18 @@ def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
             "peak_rss_bytes": m.get("peak_rss_bytes") or rep.get("peak_rss_bytes"), "model_bytes": m.get("model_bytes"),
             "primitives": m.get("n_gaussians") or m.get("n_params"), "stopped_because": m.get("stopped_because"),
             "wall_seconds": run["wall_seconds"], "curve": m.get("curve", []),
-            "warnings": [w.get("code") for w in rep.get("warnings", [])]}
+            "warnings": [w.get("code") for w in rep.get("warnings", [])], "reused": bool(run.get("reused")), "fallback": fallback_of(rep)}
+
+
+def pick(values: tuple[str, ...] | list[str], only: str | None) -> list[str]:
+    """The values named in a comma-separated --only-style filter (all when it is empty)."""
+    if not only:
+        return list(values)
+    want = [x.strip() for x in only.split(",") if x.strip()]
+    unknown = [x for x in want if x not in values]
+    if unknown:
+        raise ValueError(f"unknown {unknown}; choose from {', '.join(values)}")
+    return [v for v in values if v in want]
 
 
 def write_rows(out: Path, name: str, rows: list[dict[str, Any]], extra: dict[str, Any] | None = None) -> None:

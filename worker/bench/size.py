@@ -6,7 +6,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from worker.bench.common import datasets_dir, plt, quick_lego, row_from, run_reconstruct, write_rows
+from worker.bench.common import (
+    datasets_dir,
+    finished_run,
+    pick,
+    plt,
+    quick_lego,
+    row_from,
+    run_reconstruct,
+    write_rows,
+)
 from worker.bench.speed_accuracy import DATASETS
 
 BUDGETS = {"gaussians": ("max_gaussians", [10_000, 30_000, 100_000, 300_000]),
@@ -15,24 +24,32 @@ QUICK = {"gaussians": ("max_gaussians", [3_000])}
 QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
 
 
-def run_size_bench(out: Path, quick: bool = False) -> dict[str, Any]:
+def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
+                   methods: str | None = None) -> dict[str, Any]:
+    """Runs the selected (dataset, method) budgets that have no finished run under out/runs, then charts every
+    finished one. The auto runs are named as the speed-accuracy suite names them: with the same --out, the
+    two suites share them."""
     root = datasets_dir()
-    datasets = ["nerf_synthetic_lego"] if quick else ["nerf_synthetic_lego", "ngp_fox"]
+    all_sets = ("nerf_synthetic_lego",) if quick else ("nerf_synthetic_lego", "ngp_fox")
     budgets = QUICK if quick else BUDGETS
+    want_sets, want_methods = set(pick(all_sets, datasets)), set(pick(tuple(budgets), methods))
     rows = []
-    for ds in datasets:
+    for ds in all_sets:
         rel, split = DATASETS[ds]
-        inp = quick_lego(out / "quick-lego") if quick else root / rel
         for method, (opt, values) in budgets.items():
             base = dict(QUICK_OPTIONS) if quick else {}
-            for v in values:
-                run = run_reconstruct(inp, out / "runs" / f"{ds}-{method}-{opt}-{v}", method, "balanced",
-                                      {**base, opt: v}, split)
-                rows.append(row_from(run, suite="size", dataset=ds, method=method, preset="balanced",
-                                     condition=f"{opt}={v}", seed=0))
-            run = run_reconstruct(inp, out / "runs" / f"{ds}-{method}-auto", method, "auto", base, split)
-            rows.append(row_from(run, suite="size", dataset=ds, method=method, preset="auto", condition="auto",
-                                 seed=0))
+            chosen = ds in want_sets and method in want_methods
+            runs = [(f"{ds}-{method}-{opt}-{v}", "balanced", {**base, opt: v}, f"{opt}={v}") for v in values]
+            runs.append((f"{ds}-{method}-auto", "auto", base, "auto"))
+            for name, preset, opts, cond in runs:
+                if chosen:
+                    inp = quick_lego(out / "quick-lego") if quick else root / rel
+                    run = run_reconstruct(inp, out / "runs" / name, method, preset, opts, split,
+                                          sfm_cache=out / "sfm-cache")
+                elif not (run := finished_run(out / "runs" / name, method, preset, opts, 0)):
+                    continue
+                rows.append(row_from(run, suite="size", dataset=ds, method=method, preset=preset, condition=cond,
+                                     seed=0))
     write_rows(out, "size", rows, {"quick": quick})
     chart(rows, out)
     return {"runs": len(rows), "rows": [{k: r[k] for k in ("dataset", "method", "condition", "psnr", "model_bytes")}

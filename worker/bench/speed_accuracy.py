@@ -7,7 +7,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from worker.bench.common import datasets_dir, plt, quick_lego, row_from, run_reconstruct, write_rows
+from worker.bench.common import (
+    datasets_dir,
+    finished_run,
+    pick,
+    plt,
+    quick_lego,
+    row_from,
+    run_reconstruct,
+    write_rows,
+)
 
 # dataset -> (input folder relative to the datasets dir, eval split)
 DATASETS = {
@@ -30,21 +39,84 @@ def cases(quick: bool) -> list[dict[str, Any]]:
             for p in PRESETS]
 
 
-def run_speed_accuracy_bench(out: Path, quick: bool = False) -> dict[str, Any]:
+def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | None = None,
+                             methods: str | None = None, presets: str | None = None) -> dict[str, Any]:
+    """Runs the cases the filters select (comma lists; all by default) that have no finished run in out/runs,
+    then writes the CSV, JSON and charts of every finished run there: a full grid can be completed in parts."""
     root = datasets_dir()
+    want = (set(pick(tuple(DATASETS), datasets)), set(pick(METHODS, methods)), set(pick(PRESETS, presets)))
     rows = []
     for case in cases(quick):
         rel, split = DATASETS[case["dataset"]]
-        inp = quick_lego(out / "quick-lego") if quick else root / rel
         run_dir = out / "runs" / f"{case['dataset']}-{case['method']}-{case['preset']}"
         opts = {k: v for k, v in case["options"].items() if not (k == "export_mesh" and case["method"] != "nerf")}
-        run = run_reconstruct(inp, run_dir, case["method"], case["preset"], opts, split)
+        if (case["dataset"], case["method"], case["preset"]) in [(d, m, p) for d in want[0] for m in want[1]
+                                                                 for p in want[2]]:
+            inp = quick_lego(out / "quick-lego") if quick else root / rel
+            run = run_reconstruct(inp, run_dir, case["method"], case["preset"], opts, split,
+                                  sfm_cache=out / "sfm-cache")
+        elif not (run := finished_run(run_dir, case["method"], case["preset"], opts, 0)):
+            continue
         rows.append(row_from(run, suite="speed-accuracy", dataset=case["dataset"], method=case["method"],
                              preset=case["preset"], condition="default", seed=0))
-    write_rows(out, "speed-accuracy", rows, {"quick": quick})
+    targets = auto_targets(rows)
+    write_rows(out, "speed-accuracy", rows, {"quick": quick, "auto_targets": targets})
     chart(rows, out)
-    return {"runs": len(rows), "ok": sum(r["status"] == "succeeded" for r in rows),
+    write_table(rows, targets, out / "speed-accuracy.md")
+    return {"runs": len(rows), "ok": sum(r["status"] == "succeeded" for r in rows), "auto_targets": targets,
             "rows": [{k: r[k] for k in ("dataset", "method", "preset", "psnr", "train_seconds")} for r in rows]}
+
+
+# issue 8: `auto` within 0.3 dB of the best fixed preset, with <= 1/3 of its bytes and <= 1/2 of its time
+TARGET = {"psnr_within_db": 0.3, "bytes_ratio": 1 / 3, "time_ratio": 1 / 2}
+
+
+def auto_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (dataset, method): `auto` against the fixed preset of the best held-out PSNR."""
+    out = []
+    for ds, method in sorted({(r["dataset"], r["method"]) for r in rows}):
+        ok = {r["preset"]: r for r in rows if (r["dataset"], r["method"]) == (ds, method)
+              and r["status"] == "succeeded" and r.get("psnr") is not None}
+        fixed = [ok[p] for p in PRESETS if p != "auto" and p in ok]
+        auto = ok.get("auto")
+        if not auto or not fixed:
+            continue
+        best = max(fixed, key=lambda r: r["psnr"])
+        d = auto["psnr"] - best["psnr"]
+        br = auto["model_bytes"] / best["model_bytes"] if auto.get("model_bytes") and best.get("model_bytes") else None
+        tr = auto["train_seconds"] / best["train_seconds"]
+        holds = d >= -TARGET["psnr_within_db"] and br is not None and br <= TARGET["bytes_ratio"] + 1e-9 \
+            and tr <= TARGET["time_ratio"] + 1e-9
+        out.append({"dataset": ds, "method": method, "best_fixed": best["preset"], "psnr_delta_db": round(d, 3),
+                    "bytes_ratio": None if br is None else round(br, 3), "time_ratio": round(tr, 3),
+                    "holds": bool(holds), "fixed_presets_run": [r["preset"] for r in fixed],
+                    "complete": len(fixed) == len(PRESETS) - 1, "auto_stopped_because": auto.get("stopped_because")})
+    return out
+
+
+def write_table(rows: list[dict[str, Any]], targets: list[dict[str, Any]], path: Path) -> None:
+    """The suite's figures as a markdown table (regenerated with the CSV)."""
+    def f(v: Any, fmt: str) -> str:
+        return "" if v is None else format(v, fmt)
+
+    lines = ["| dataset | method | preset | status | train s | PSNR | SSIM | model MB | primitives | peak RSS GB | "
+             "stopped |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['dataset']} | {r['method']} | {r['preset']} | {r['status']}"
+                     f"{' ' + r['error_code'] if r.get('error_code') else ''} | {f(r.get('train_seconds'), '.0f')} | "
+                     f"{f(r.get('psnr'), '.2f')} | {f(r.get('ssim'), '.3f')} | "
+                     f"{f(r['model_bytes'] / 1e6 if r.get('model_bytes') else None, '.1f')} | "
+                     f"{f(r.get('primitives'), ',')} | "
+                     f"{f(r['peak_rss_bytes'] / 2**30 if r.get('peak_rss_bytes') else None, '.2f')} | "
+                     f"{r.get('stopped_because') or ''} |")
+    lines += ["", "`auto` against the best fixed preset (target: within 0.3 dB, <= 1/3 of the bytes, <= 1/2 of the time):",
+              "", "| dataset | method | best fixed | PSNR delta dB | bytes ratio | time ratio | holds | fixed presets run |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in targets:
+        lines.append(f"| {t['dataset']} | {t['method']} | {t['best_fixed']} | {t['psnr_delta_db']:+.2f} | "
+                     f"{t['bytes_ratio']} | {t['time_ratio']} | {'yes' if t['holds'] else 'no'} | "
+                     f"{', '.join(t['fixed_presets_run'])} |")
+    path.write_text("\n".join(lines) + "\n")
 
 
 def pareto(points: list[tuple[float, float]]) -> list[tuple[float, float]]:

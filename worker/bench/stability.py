@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from worker.bench.common import datasets_dir, plt, row_from, run_reconstruct, write_rows
+from worker.bench.common import datasets_dir, finished_run, pick, plt, row_from, run_reconstruct, write_rows
 
 QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
 
@@ -44,8 +44,9 @@ def make_input(cond: dict[str, Any], work: Path, quick: bool, rng: np.random.Gen
     work.mkdir(parents=True, exist_ok=True)
     train = json.loads((lego / "transforms_train.json").read_text())
     test = json.loads((lego / "transforms_test.json").read_text())
-    if quick:
-        train["frames"], test["frames"] = train["frames"][:30], test["frames"][:6]
+    # held-out: every 8th of the 200 test views (25), enough to rank conditions at a fraction of the eval time
+    train["frames"], test["frames"] = (train["frames"][:30], test["frames"][:6]) if quick else \
+        (train["frames"], test["frames"][::8])
     frames = train["frames"]
     frac = cond.get("fraction")
     if frac and frac != "100%":
@@ -83,17 +84,24 @@ def make_input(cond: dict[str, Any], work: Path, quick: bool, rng: np.random.Gen
     return work, "test"
 
 
-def run_stability_bench(out: Path, quick: bool = False, methods: tuple[str, ...] | None = None) -> dict[str, Any]:
-    methods = methods or (("gaussians",) if quick else ("gaussians", "nerf"))
+def run_stability_bench(out: Path, quick: bool = False, methods: str | None = None) -> dict[str, Any]:
+    """Runs the selected methods' conditions that have no finished run under out/runs (so the suite can be
+    completed in parts), then summarises every finished run there."""
+    chosen = pick(("gaussians", "nerf"), methods) if methods else (["gaussians"] if quick else ["gaussians", "nerf"])
     rows = []
-    for method in methods:
+    for method in ("gaussians", "nerf"):
         for i, cond in enumerate(conditions(quick)):
             seed = cond.get("seed", 0)
-            rng = np.random.default_rng(1000 + i)
             tag = f"{method}-{cond['name']}-{seed}"
-            inp, split = make_input(cond, out / "inputs" / tag, quick, rng)
             opts = dict(QUICK_OPTIONS) if quick else {}
-            run = run_reconstruct(inp, out / "runs" / tag, method, "preview", opts, split, seed=seed)
+            if method not in chosen:
+                if not (run := finished_run(out / "runs" / tag, method, "preview", opts, seed)):
+                    continue
+            else:
+                rng = np.random.default_rng(1000 + i)
+                inp, split = make_input(cond, out / "inputs" / tag, quick, rng)
+                run = run_reconstruct(inp, out / "runs" / tag, method, "preview", opts, split, seed=seed,
+                                      sfm_cache=out / "sfm-cache")
             rows.append(row_from(run, suite="stability", dataset="nerf_synthetic_lego" if "images" not in cond
                                  else cond["images"], method=method, preset="preview", condition=cond["name"],
                                  seed=seed))
@@ -116,6 +124,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "runs": len(rs), "success_rate": len(ok) / len(rs),
             "psnr_mean": float(ps.mean()) if len(ps) else None, "psnr_std": float(ps.std()) if len(ps) else None,
             "failure_codes": sorted({r["error_code"] for r in rs if r.get("error_code")}),
+            "fallbacks": sorted({r["fallback"] for r in rs if r.get("fallback")}),
             "warnings": sorted({w for r in rs for w in r.get("warnings", [])})}
     return out
 

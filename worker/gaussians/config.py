@@ -16,6 +16,13 @@ class GaussiansConfig:
     budget_factor: float = 10.0
     min_budget: int = 20_000
     max_budget: int = 150_000
+    # a scene without SfM points (known poses): budget from the training views' pixels (this many gaussians per
+    # pixel of one view at the training resolution, clamped as above); 0 = max_budget
+    budget_per_pixel: float = 0.0
+    # growth: "schedule" fills the budget on a fixed schedule; "while_improving" checks held-out PSNR at each
+    # evaluation at full resolution and freezes the count where a round of growth gained < grow_min_db
+    growth: str = "schedule"
+    grow_min_db: float = 0.1
     init_random: int = 30_000  # random points inside the cameras' frustums when the scene has none
     init_extent: float = 0.7  # random init inside ± init_extent × scene radius
     init_color: str = "gray"  # gray (0.5 ± noise: fog that starts neutral) | random
@@ -82,9 +89,12 @@ PRESETS: dict[str, GaussiansConfig] = {
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
     # sizes the model from the scene and stops when held-out PSNR stops improving
+    # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
+    # improves and stops at a plateau; max_seconds is a cap, half of quality's
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=1800.0, budget_factor=10.0, min_budget=20_000, max_budget=200_000,
-        init_random=10_000, early_stop=True, eval_points=30, densify_until_frac=0.35, densify_from_step=50,
+        preset="auto", max_seconds=900.0, budget_factor=6.0, min_budget=20_000, max_budget=130_000,
+        budget_per_pixel=0.2, growth="while_improving", grow_min_db=0.1, init_random=10_000, early_stop=True,
+        plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.3),
 }
 
@@ -144,6 +154,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
     cfg = replace(cfg, **updates)
     if cfg.sh_degree < 0 or cfg.sh_degree > 3:
         raise ValueError("sh_degree must be 0..3")
+    if cfg.growth not in ("schedule", "while_improving"):
+        raise ValueError("growth must be schedule or while_improving")
     return cfg
 
 

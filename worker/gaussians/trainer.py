@@ -239,13 +239,20 @@ def _bg_tensor(name: str, gen: torch.Generator) -> torch.Tensor:
     return torch.zeros(3)
 
 
-def _budget(scene: Scene, cfg: GaussiansConfig) -> int:
+def _budget(scene: Scene, cfg: GaussiansConfig, base: float = 1.0) -> tuple[int, dict[str, Any]]:
+    """The gaussian count the scene gets, and what it was sized from (reported)."""
     if cfg.max_gaussians:
-        return int(cfg.max_gaussians)
+        return int(cfg.max_gaussians), {"from": "max_gaussians"}
+    clamp = lambda x: int(min(cfg.max_budget, max(cfg.min_budget, x)))  # noqa: E731
     n = len(scene.points)
-    if n < 100:  # random init: no SfM evidence of the scene's complexity, use the preset's ceiling
-        return int(cfg.max_budget)
-    return int(min(cfg.max_budget, max(cfg.min_budget, cfg.budget_factor * n)))
+    if n >= 100:
+        return clamp(cfg.budget_factor * n), {"from": "sfm_points", "points": n, "factor": cfg.budget_factor}
+    if cfg.budget_per_pixel > 0 and scene.train:  # known poses, no points: the detail a view can show
+        px = float(np.median([c.width * c.height for c in scene.train])) * base * base
+        return clamp(cfg.budget_per_pixel * px), {"from": "pixels_per_view", "pixels": int(px),
+                                                  "factor": cfg.budget_per_pixel}
+    # random init: no evidence of the scene's complexity, use the preset's ceiling
+    return int(cfg.max_budget), {"from": "max_budget"}
 
 
 def _extent(scene: Scene) -> float:
@@ -285,11 +292,14 @@ class Trainer:
         self.dev = "cuda" if self.backend == "cuda" else "cpu"
         self.timer = Timer()
         self.bg_name = _background(cfg, scene)
-        self.budget = _budget(scene, cfg)
         self.extent = _extent(scene)
         if not scene.train:
             raise PipelineError("TOO_FEW_IMAGES", "the scene has no training views")
         self.base = base_factor(scene.train[0], cfg)
+        self.budget, self.sizing = _budget(scene, cfg, self.base)
+        self.sizing["budget"] = self.budget
+        # why the count stopped growing: schedule | psnr (a round of growth gained < grow_min_db) | budget
+        self.growth: dict[str, Any] = {"rule": cfg.growth, "stopped": None}
         self.views = Views(scene.train, scene.background, self.base)
         test = scene.test
         k = min(cfg.eval_views, len(test))
@@ -358,7 +368,7 @@ class Trainer:
                 "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "cpu_seconds": self.cpu_seconds,
                 "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
-                "version": 1}
+                "growth": self.growth, "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -373,6 +383,8 @@ class Trainer:
         self.grad_acc, self.grad_cnt = st["grad_acc"], st["grad_cnt"]
         self.resets_done = st["resets_done"]
         self.cpu_seconds = float(st.get("cpu_seconds", 0.0))
+        self.budget = int(st.get("budget", self.budget))
+        self.growth = dict(st.get("growth", self.growth))
         self.resumed_from = self.step
 
     def checkpoint(self) -> None:
@@ -517,6 +529,8 @@ class Trainer:
             if self.elapsed >= next_eval:
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
+                if cfg.growth == "while_improving":
+                    self._gate_growth(f)
                 if cfg.early_stop and self._plateau(f):
                     stopped = "plateau"
                     break
@@ -544,13 +558,37 @@ class Trainer:
                              elapsed=round(self.elapsed, 2))
         self.stopped = stopped
         self.steps_here = steps_here
+        if not self.growth["stopped"]:
+            self.growth.update(stopped="schedule", n=self.n)
         psnr_now = self.eval_subset() if (not self.curve or self.curve[-1]["step"] != self.step) else psnr_now
         self.checkpoint()
         return self.finish()
 
+    def _gate_growth(self, f: float) -> None:
+        """Freezes the gaussian count where the last round of growth did not pay: between two held-out
+        evaluations, both at full resolution (a resolution switch moves PSNR for other reasons), the count
+        grew and PSNR gained less than grow_min_db."""
+        c = self.cfg
+        if self.growth["stopped"] or len(self.curve) < 2:
+            return
+        prev, cur = self.curve[-2], self.curve[-1]
+        if self.n >= 0.98 * self.budget:
+            self.growth.update(stopped="budget", n=self.n, t=cur["t"])
+            return
+        if f >= c.densify_until_frac:
+            self.growth.update(stopped="schedule", n=self.n, t=cur["t"])
+            return
+        full_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
+        gain = cur["psnr"] - prev["psnr"]
+        if full_res and cur["n_gaussians"] > prev["n_gaussians"] and gain < c.grow_min_db:
+            self.budget = self.n
+            self.growth.update(stopped="psnr", n=self.n, t=cur["t"], gain_db=round(gain, 4),
+                               grew_from=prev["n_gaussians"])
+
     def _plateau(self, f: float) -> bool:
         c = self.cfg
-        if f < c.densify_until_frac or len(self.curve) < c.plateau_patience + 1:
+        growing = f < c.densify_until_frac and self.growth["stopped"] != "psnr"
+        if growing or len(self.curve) < c.plateau_patience + 1:
             return False
         recent = [x["psnr"] for x in self.curve[-(c.plateau_patience + 1):]]
         return max(recent[1:]) - recent[0] < c.plateau_db
@@ -639,7 +677,8 @@ class Trainer:
             # CPU seconds of this process over the training steps (all threads): with the wall time it shows
             # how much of the machine the run actually got when other processes share it
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
-            "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget,
+            "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
+            "growth": self.growth,
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,
