@@ -1,6 +1,6 @@
 """What each preset typically costs, read from the committed benchmark results (docs/benchmarks/).
 
-The speed-accuracy suite (several datasets) is preferred; until it has been run in full, the per-method
+The speed-accuracy suite (several datasets) is preferred; for a preset it has not run yet, the per-method
 lego benchmarks on the quiet machine answer, and say so in `source`.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 from worker.settings import REPO_ROOT
 
 BENCH = REPO_ROOT / "docs" / "benchmarks"
-BENCH_CSV = BENCH / "speed-accuracy.csv"
+BENCH_CSV = BENCH / "suites" / "speed-accuracy.csv"
 # method -> (committed per-method benchmark CSV, dataset it ran on)
 METHOD_CSV = {"gaussians": (BENCH / "gaussians-quiet" / "gaussians_bench.csv", "nerf_synthetic_lego"),
               "nerf": (BENCH / "nerf-quiet" / "nerf_bench.csv", "nerf_synthetic_lego")}
@@ -28,21 +28,24 @@ def _read(path: Path) -> list[dict[str, str]]:
 
 
 @lru_cache
-def _rows(method: str) -> tuple[list[dict[str, str]], str]:
-    rows = [r for r in _read(BENCH_CSV) if r.get("method") == method]
+def _rows(method: str, preset: str) -> tuple[list[dict[str, str]], str]:
+    rows = [r for r in _read(BENCH_CSV) if r.get("method") == method and r.get("preset") == preset
+            and r.get("status") == "succeeded"]
     if rows:
         return rows, str(BENCH_CSV.relative_to(REPO_ROOT))
     path, dataset = METHOD_CSV.get(method, (None, ""))
     if path is None:
         return [], ""
     # the per-method benchmarks name their runs; only runs of a preset at its defaults count
-    rows = [dict(r, dataset=dataset) for r in _read(path) if r.get("name", r.get("preset")) == r.get("preset")]
+    rows = [dict(r, dataset=dataset) for r in _read(path) if r.get("name", r.get("preset")) == r.get("preset")
+            and r.get("preset") == preset]
     return rows, str(path.relative_to(REPO_ROOT))
 
 
 def typical_costs(method: str, preset: str) -> dict[str, Any]:
-    all_rows, source = _rows(method)
-    rows = [r for r in all_rows if r.get("preset") == preset]
+    """Medians over the suite's finished runs of this preset (all its datasets); the per-method lego benchmark
+    answers for a preset the suite has not run yet."""
+    rows, source = _rows(method, preset)
     if not rows:
         return {}
 

@@ -32,3 +32,27 @@ export function errorBox(job: Job): HTMLElement | null {
     job.error.hint ? h("p", { class: "help" }, "Hint: ", job.error.hint) : null,
   );
 }
+
+const STOP_REASONS: Record<string, string> = {
+  plateau: "held-out PSNR stopped improving (plateau)",
+  budget: "the time budget ran out",
+  max_steps: "the step limit was reached",
+};
+
+/** Why training ended, in words (the trainer's `stopped_because`). */
+export function stopReason(m: Record<string, unknown>): string | null {
+  const s = m.stopped_because;
+  return typeof s === "string" ? STOP_REASONS[s] ?? s : null;
+}
+
+/** How the model's size was decided (gaussians: `sizing` and `growth`). */
+export function growthNote(m: Record<string, unknown>): string | null {
+  const g = m.growth as { stopped?: string; n?: number; gain_db?: number } | undefined;
+  const sz = m.sizing as { from?: string; budget?: number } | undefined;
+  if (!g || !sz) return null;
+  const from = { sfm_points: "SfM points", pixels_per_view: "pixels per view", max_gaussians: "max_gaussians option", max_budget: "the preset's ceiling" }[sz.from ?? ""] ?? sz.from;
+  const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from})`;
+  if (g.stopped === "psnr") return `growth stopped at ${g.n?.toLocaleString("en-US")}: a round gained only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
+  if (g.stopped === "budget") return `grew to the ${cap}`;
+  return `grew on schedule; ${cap}`;
+}

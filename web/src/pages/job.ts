@@ -2,7 +2,7 @@ import { api, getRaw, ok, type Job } from "../api/client";
 import { lineChart } from "../lib/chart";
 import { clear, h } from "../lib/dom";
 import { MODEL_BYTES_KEYS, TRAIN_SECONDS_KEYS, curveOf, formatBytes, formatDuration, formatTime, pickNumber } from "../lib/format";
-import { errorBox, progressCell, psnrOf, stateBadge } from "../lib/jobUi";
+import { errorBox, growthNote, progressCell, psnrOf, stateBadge, stopReason } from "../lib/jobUi";
 import { TERMINAL, watchJob } from "../lib/liveJob";
 import { eventPayload } from "../lib/sse";
 import { go } from "../main";
@@ -104,6 +104,10 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
       if (ts !== null) rows.push(["Train time", formatDuration(ts)]);
       const mb = pickNumber(m, MODEL_BYTES_KEYS);
       if (mb !== null) rows.push(["Model size", formatBytes(mb)]);
+      const why = stopReason(m);
+      if (why) rows.push(["Why it stopped", why]);
+      const grew = growthNote(m);
+      if (grew) rows.push(["Model growth", grew]);
       for (const [k, v] of Object.entries(m)) {
         if (k === "curve" || typeof v === "object") continue;
         if (["psnr", ...TRAIN_SECONDS_KEYS, ...MODEL_BYTES_KEYS].includes(k)) continue;

@@ -1,0 +1,19 @@
+import { describe, expect, it } from "vitest";
+import { growthNote, stopReason } from "./jobUi";
+
+describe("why training stopped and how big the model grew", () => {
+  it("says plateau, budget or the raw reason", () => {
+    expect(stopReason({ stopped_because: "plateau" })).toContain("plateau");
+    expect(stopReason({ stopped_because: "budget" })).toContain("time budget");
+    expect(stopReason({ stopped_because: "something_new" })).toBe("something_new");
+    expect(stopReason({})).toBeNull();
+  });
+  it("explains the auto preset's sizing and growth", () => {
+    const sizing = { from: "pixels_per_view", budget: 128000 };
+    expect(growthNote({ sizing, growth: { stopped: "psnr", n: 91234, gain_db: 0.042 } }))
+      .toBe("growth stopped at 91,234: a round gained only 0.04 dB; ceiling 128,000 (from pixels per view)");
+    expect(growthNote({ sizing, growth: { stopped: "budget", n: 127000 } })).toContain("grew to the ceiling 128,000");
+    expect(growthNote({ sizing: { from: "sfm_points", budget: 60000 }, growth: { stopped: "schedule" } })).toContain("SfM points");
+    expect(growthNote({ psnr: 30 })).toBeNull();
+  });
+});
