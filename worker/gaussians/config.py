@@ -90,9 +90,9 @@ PRESETS: dict[str, GaussiansConfig] = {
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
     # sizes the model from the scene and stops when held-out PSNR stops improving
     # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
-    # improves and stops at a plateau; max_seconds is a cap, half of quality's
+    # improves and stops at a plateau; max_seconds is a cap, under half of quality's
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=900.0, budget_factor=6.0, min_budget=20_000, max_budget=130_000,
+        preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=130_000,
         budget_per_pixel=0.2, growth="while_improving", grow_min_db=0.1, init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.3),
@@ -100,8 +100,8 @@ PRESETS: dict[str, GaussiansConfig] = {
 
 OPTIONS: list[dict[str, Any]] = [
     {"name": "preset", "type": "choice", "default": "balanced", "choices": list(PRESETS), "min": None,
-     "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (stops "
-                          "when held-out quality stops improving)."},
+     "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (sized from "
+                          "the scene, grows while held-out PSNR improves, stops at a plateau, ≤ 14 min)."},
     {"name": "max_seconds", "type": "float", "default": None, "min": 5, "max": 86_400, "choices": None,
      "help": "Training wall-time budget in seconds (overrides the preset's)."},
     {"name": "max_gaussians", "type": "int", "default": None, "min": 1_000, "max": 10_000_000,
