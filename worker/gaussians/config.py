@@ -92,10 +92,10 @@ PRESETS: dict[str, GaussiansConfig] = {
     # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
     # improves and stops at a plateau; max_seconds is a cap, under half of quality's
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=130_000,
-        budget_per_pixel=0.2, growth="while_improving", grow_min_db=0.1, init_random=10_000, early_stop=True,
+        preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
+        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
-        res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.3),
+        res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),
 }
 
 OPTIONS: list[dict[str, Any]] = [
