@@ -59,6 +59,19 @@ def test_method_surface():
     assert nerf.PRESETS["preview"].max_seconds <= 120 and nerf.PRESETS["balanced"].max_seconds <= 600
 
 
+def test_auto_sizes_the_table_from_the_pixels_and_caps_under_half_of_quality(datasets):
+    import worker.nerf as nerf
+    from worker.scene import load_transforms
+
+    lego = load_transforms(datasets / "nerf_synthetic_lego")  # 100 training views of 400×400
+    cfg = nerf.make_config("auto", {}, lego)
+    assert cfg.log2_hashmap_size == 17 < nerf.PRESETS["balanced"].log2_hashmap_size
+    small = type(lego)(cameras=[c.scaled(0.25) for c in lego.train[:10]], to_input=lego.to_input)
+    assert nerf.make_config("auto", {}, small).log2_hashmap_size == 15
+    assert nerf.make_config("auto", {"log2_hashmap_size": 19}, lego).log2_hashmap_size == 19  # options win
+    assert 2 * nerf.PRESETS["auto"].max_seconds < nerf.PRESETS["quality"].max_seconds
+
+
 def test_short_train_improves_psnr(trained):
     from worker.scene import load_image
 

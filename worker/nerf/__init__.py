@@ -79,7 +79,8 @@ PRESETS: dict[str, NerfConfig] = {
     "quality": NerfConfig(preset="quality", max_seconds=1800.0, log2_hashmap_size=19, resolution_factor=2.0,
                           occupancy_resolution=128, samples_per_step=1 << 18, eval_every_seconds=120.0,
                           early_stop_patience=4, mesh_resolution=384, mesh_faces=500_000, min_psnr=25.0),
-    "auto": NerfConfig(preset="auto", max_seconds=1200.0, early_stop_patience=3, eval_every_seconds=60.0,
+    # sized from the scene (auto_config), stops at a plateau; the cap is under half of quality's
+    "auto": NerfConfig(preset="auto", max_seconds=840.0, early_stop_patience=3, eval_every_seconds=60.0,
                        min_psnr=24.0),
 }
 
@@ -144,10 +145,12 @@ OPTIONS: list[dict[str, Any]] = _options()
 
 
 def auto_config(scene: Scene, base: NerfConfig) -> NerfConfig:
-    """Size the model from the scene: table size from the pixel count, occupancy from the extent."""
+    """Size the model from the scene: hash-table size from the training pixel count (an entry per ~128
+    training pixels, 2^15..2^18; lego's 100 views of 400×400 get 2^17, a quarter of balanced's table),
+    occupancy resolution from the image resolution. Not yet measured against the fixed presets."""
     cams = scene.train or scene.cameras
     pixels = sum(c.width * c.height for c in cams)
-    log2 = int(min(19, max(15, math.ceil(math.log2(max(1, pixels) / 32)))))
+    log2 = int(min(18, max(15, math.ceil(math.log2(max(1, pixels) / 128)))))
     mean_res = float(np.mean([max(c.width, c.height) for c in cams])) if cams else 400
     occ = 128 if mean_res >= 300 else 64
     return dataclasses.replace(base, log2_hashmap_size=log2, occupancy_resolution=occ)
