@@ -160,7 +160,9 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
           out: Path = typer.Option(Path("out/bench"), "--out"), quick: bool = False,
           datasets: str = typer.Option("", help="speed-accuracy, size: comma list of datasets (default all)"),
           methods: str = typer.Option("", help="speed-accuracy, stability, size: comma list of methods"),
-          presets: str = typer.Option("", help="speed-accuracy: comma list of presets")):
+          presets: str = typer.Option("", help="speed-accuracy: comma list of presets"),
+          charts: bool = typer.Option(False, "--charts", help="speed-accuracy, stability, size: run nothing, "
+                                                               "redraw the CSV, JSON and charts from --out's runs")):
     """Benchmarks: write JSON, CSV and PNG charts under --out. The multi-run suites resume: a run already
     finished under --out is reused, so a grid can be completed in parts with the filters."""
     import importlib
@@ -178,11 +180,13 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
             raise typer.Exit(2) from None
     fn = getattr(mod, f"run_{module_name}_bench")
     out.mkdir(parents=True, exist_ok=True)
-    filters = {k: v for k, v in (("datasets", datasets), ("methods", methods), ("presets", presets)) if v}
+    filters = {k: v for k, v in (("datasets", datasets), ("methods", methods), ("presets", presets),
+                                 ("charts_only", charts)) if v}
     accepted = inspect.signature(fn).parameters
     bad = [k for k in filters if k not in accepted]
     if bad:
-        typer.echo(f"error: suite {suite!r} takes no --{', --'.join(bad)}", err=True)
+        flags = ", ".join("--charts" if k == "charts_only" else f"--{k}" for k in bad)
+        typer.echo(f"error: suite {suite!r} takes no {flags}", err=True)
         raise typer.Exit(2)
     try:
         result = fn(out, quick=quick, **filters)

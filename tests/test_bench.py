@@ -13,8 +13,8 @@ from tests.conftest import REPO
 from worker.bench.common import COLUMNS
 
 
-def run_suite(suite: str, out) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "server.cli", "bench", suite, "--out", str(out), "--quick"],
+def run_suite(suite: str, out, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "server.cli", "bench", suite, "--out", str(out), "--quick", *extra],
                           cwd=REPO, capture_output=True, text=True, timeout=1200)
 
 
@@ -30,6 +30,13 @@ def test_quick_suite_writes_csv_json_and_chart(suite, tmp_path):
     doc = json.loads((tmp_path / f"{suite}.json").read_text())
     assert doc["machine"]["cores"] >= 1 and len(doc["rows"]) == len(rows)
     assert (tmp_path / f"{suite}.png").stat().st_size > 5000
+    # --charts runs nothing: the same rows come back from the finished runs, marked reused
+    (tmp_path / f"{suite}.png").unlink()
+    r = run_suite(suite, tmp_path, "--charts")
+    assert r.returncode == 0, r.stderr[-3000:]
+    again = json.loads((tmp_path / f"{suite}.json").read_text())["rows"]
+    assert [(x["condition"], x["psnr"]) for x in again] == [(x["condition"], x["psnr"]) for x in doc["rows"]]
+    assert all(x["reused"] for x in again) and (tmp_path / f"{suite}.png").exists()
 
 
 def test_pareto_front_keeps_only_undominated_points():

@@ -25,7 +25,7 @@ QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
 
 
 def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
-                   methods: str | None = None) -> dict[str, Any]:
+                   methods: str | None = None, charts_only: bool = False) -> dict[str, Any]:
     """Runs the selected (dataset, method) budgets that have no finished run under out/runs, then charts every
     finished one. The auto runs are named as the speed-accuracy suite names them: with the same --out, the
     two suites share them."""
@@ -38,7 +38,7 @@ def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
         rel, split = DATASETS[ds]
         for method, (opt, values) in budgets.items():
             base = dict(QUICK_OPTIONS) if quick else {}
-            chosen = ds in want_sets and method in want_methods
+            chosen = ds in want_sets and method in want_methods and not charts_only
             runs = [(f"{ds}-{method}-{opt}-{v}", "balanced", {**base, opt: v}, f"{opt}={v}") for v in values]
             runs.append((f"{ds}-{method}-auto", "auto", base, "auto"))
             for name, preset, opts, cond in runs:

@@ -40,9 +40,11 @@ def cases(quick: bool) -> list[dict[str, Any]]:
 
 
 def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | None = None,
-                             methods: str | None = None, presets: str | None = None) -> dict[str, Any]:
+                             methods: str | None = None, presets: str | None = None,
+                             charts_only: bool = False) -> dict[str, Any]:
     """Runs the cases the filters select (comma lists; all by default) that have no finished run in out/runs,
-    then writes the CSV, JSON and charts of every finished run there: a full grid can be completed in parts."""
+    then writes the CSV, JSON and charts of every finished run there: a full grid can be completed in parts.
+    charts_only: run nothing, redraw from the finished runs."""
     root = datasets_dir()
     want = (set(pick(tuple(DATASETS), datasets)), set(pick(METHODS, methods)), set(pick(PRESETS, presets)))
     rows = []
@@ -50,8 +52,8 @@ def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | Non
         rel, split = DATASETS[case["dataset"]]
         run_dir = out / "runs" / f"{case['dataset']}-{case['method']}-{case['preset']}"
         opts = {k: v for k, v in case["options"].items() if not (k == "export_mesh" and case["method"] != "nerf")}
-        if (case["dataset"], case["method"], case["preset"]) in [(d, m, p) for d in want[0] for m in want[1]
-                                                                 for p in want[2]]:
+        if not charts_only and case["dataset"] in want[0] and case["method"] in want[1] \
+                and case["preset"] in want[2]:
             inp = quick_lego(out / "quick-lego") if quick else root / rel
             run = run_reconstruct(inp, run_dir, case["method"], case["preset"], opts, split,
                                   sfm_cache=out / "sfm-cache")
@@ -128,32 +130,41 @@ def pareto(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return front
 
 
+COLORS = {"gaussians": "tab:blue", "nerf": "tab:orange"}
+
+
 def chart(rows: list[dict[str, Any]], out: Path) -> None:
+    """A row per dataset: PSNR during training, PSNR against train time (with each method's Pareto front of
+    presets) and PSNR against model size."""
     p = plt()
     ok = [r for r in rows if r.get("psnr") is not None and r.get("train_seconds")]
-    fig, axes = p.subplots(1, 3, figsize=(16, 4.5))
-    for r in ok:
-        c = r.get("curve") or []
-        if c:
-            axes[0].plot([x["t"] for x in c], [x["psnr"] for x in c], lw=1,
-                         label=f"{r['dataset'][:10]} {r['method']} {r['preset']}")
-    axes[0].set(xlabel="train seconds", ylabel="held-out PSNR (dB)", title="PSNR during training")
-    for method, marker in (("gaussians", "o"), ("nerf", "s")):
-        pts = [(r["train_seconds"], r["psnr"], r) for r in ok if r["method"] == method]
-        for t, q, r in pts:
-            axes[1].scatter(t, q, marker=marker, label=None)
-            axes[1].annotate(f"{r['preset']}", (t, q), fontsize=7)
-            if r.get("model_bytes"):
-                axes[2].scatter(r["model_bytes"] / 1e6, q, marker=marker)
-                axes[2].annotate(f"{method[0]}:{r['preset']}", (r["model_bytes"] / 1e6, q), fontsize=7)
-        front = pareto([(t, q) for t, q, _ in pts])
-        if front:
-            axes[1].plot(*zip(*front, strict=True), marker=marker, label=f"{method} Pareto front")
-    axes[1].set(xlabel="train seconds", ylabel="PSNR (dB)", title="speed vs accuracy", xscale="log")
-    axes[2].set(xlabel="model MB", ylabel="PSNR (dB)", title="size vs accuracy", xscale="log")
-    for a in axes[:2]:
-        if a.get_legend_handles_labels()[0]:
-            a.legend(fontsize=6)
+    sets = sorted({r["dataset"] for r in ok}) or ["(no finished runs)"]
+    fig, grid = p.subplots(len(sets), 3, figsize=(16, 3.8 * len(sets)), squeeze=False)
+    for axes, ds in zip(grid, sets, strict=True):
+        here = [r for r in ok if r["dataset"] == ds]
+        for r in here:
+            c = r.get("curve") or []
+            if c:
+                axes[0].plot([x["t"] for x in c], [x["psnr"] for x in c], lw=1, color=COLORS.get(r["method"]),
+                             ls={"preview": ":", "balanced": "--", "quality": "-", "auto": "-."}.get(r["preset"]),
+                             label=f"{r['method']} {r['preset']}")
+        for method, marker in (("gaussians", "o"), ("nerf", "s")):
+            pts = [r for r in here if r["method"] == method]
+            for r in pts:
+                axes[1].scatter(r["train_seconds"], r["psnr"], marker=marker, color=COLORS[method])
+                axes[1].annotate(r["preset"], (r["train_seconds"], r["psnr"]), fontsize=7)
+                if r.get("model_bytes"):
+                    axes[2].scatter(r["model_bytes"] / 1e6, r["psnr"], marker=marker, color=COLORS[method])
+                    axes[2].annotate(r["preset"], (r["model_bytes"] / 1e6, r["psnr"]), fontsize=7)
+            front = pareto([(r["train_seconds"], r["psnr"]) for r in pts])
+            if front:
+                axes[1].plot(*zip(*front, strict=True), color=COLORS[method], lw=1, label=f"{method} Pareto front")
+        axes[0].set(xlabel="train seconds", ylabel="held-out PSNR (dB)", title=f"{ds}: PSNR during training")
+        axes[1].set(xlabel="train seconds", ylabel="PSNR (dB)", title=f"{ds}: speed vs accuracy", xscale="log")
+        axes[2].set(xlabel="model MB", ylabel="PSNR (dB)", title=f"{ds}: size vs accuracy", xscale="log")
+        for a in axes[:2]:
+            if a.get_legend_handles_labels()[0]:
+                a.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(out / "speed-accuracy.png", dpi=110)
+    fig.savefig(out / "speed-accuracy.png", dpi=100)
     p.close(fig)

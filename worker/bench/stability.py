@@ -84,7 +84,8 @@ def make_input(cond: dict[str, Any], work: Path, quick: bool, rng: np.random.Gen
     return work, "test"
 
 
-def run_stability_bench(out: Path, quick: bool = False, methods: str | None = None) -> dict[str, Any]:
+def run_stability_bench(out: Path, quick: bool = False, methods: str | None = None,
+                        charts_only: bool = False) -> dict[str, Any]:
     """Runs the selected methods' conditions that have no finished run under out/runs (so the suite can be
     completed in parts), then summarises every finished run there."""
     chosen = pick(("gaussians", "nerf"), methods) if methods else (["gaussians"] if quick else ["gaussians", "nerf"])
@@ -94,7 +95,7 @@ def run_stability_bench(out: Path, quick: bool = False, methods: str | None = No
             seed = cond.get("seed", 0)
             tag = f"{method}-{cond['name']}-{seed}"
             opts = dict(QUICK_OPTIONS) if quick else {}
-            if method not in chosen:
+            if method not in chosen or charts_only:
                 if not (run := finished_run(out / "runs" / tag, method, "preview", opts, seed)):
                     continue
             else:
