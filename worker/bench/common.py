@@ -99,6 +99,10 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     sfm_cache: a folder shared by the runs of one dataset, so every preset trains on the same cameras."""
     if reuse and (done := finished_run(Path(out_dir), method, preset, options, seed)):
         return done
+    if Path(out_dir).exists():  # an unfinished or different run: start clean, never resume its checkpoint
+        import shutil
+
+        shutil.rmtree(out_dir)
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     kw = {"input_path": Path(input_path), "out_dir": Path(out_dir), "method": method, "preset": preset,
