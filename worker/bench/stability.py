@@ -74,7 +74,10 @@ def make_input(cond: dict[str, Any], work: Path, quick: bool, rng: np.random.Gen
         other = sorted((root / "hard_sacre_coeur_internet").rglob("*.jpg"))[0]
         img = cv2.resize(cv2.imread(str(other)), (400, 400), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(work / "train" / "unrelated.png"), img)
-        m = np.asarray(frames[0]["transform_matrix"])
+        # an unrelated photo has no right pose: give it one near a real view's (an identical one would be
+        # rejected up front as duplicate cameras, which is not the condition measured here)
+        m = np.asarray(frames[0]["transform_matrix"], np.float64)
+        m[:3, :3] = _rot(rng.normal(size=3), 15.0) @ m[:3, :3]
         out_frames.append({"file_path": "./train/unrelated", "transform_matrix": m.tolist()})
     for f in test["frames"]:
         src = lego / (f["file_path"] + ".png")
@@ -138,7 +141,7 @@ def chart(rows: list[dict[str, Any]], out: Path) -> None:
             for c in conds]
     ax.boxplot(data, tick_labels=[f"{m[0]}:{c}" for m, c in conds])
     ax.set_ylabel("held-out PSNR (dB)")
-    ax.set_title("PSNR spread per condition (failed runs count as 0)")
+    ax.set_title("PSNR spread per condition (a condition with no successful run is drawn at 0)")
     p.setp(ax.get_xticklabels(), rotation=45, ha="right", fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "stability.png", dpi=110)
