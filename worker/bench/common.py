@@ -9,6 +9,7 @@ import multiprocessing as mp
 import os
 import platform
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +45,11 @@ def datasets_dir() -> Path:
 
 
 def quick_lego(work: Path, n_train: int = 30, n_test: int = 6) -> Path:
-    """A trimmed copy of the lego set (a few train and test views) for --quick runs."""
+    """A trimmed copy of the lego set (a few train and test views) for --quick runs; made once per folder."""
     import shutil
 
+    if (work / "transforms_test.json").exists():
+        return work
     src = datasets_dir() / "nerf_synthetic_lego"
     for split, n in (("train", n_train), ("test", n_test)):
         meta = json.loads((src / f"transforms_{split}.json").read_text())
@@ -121,6 +124,19 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
+
+
+def run_or_reuse(run: bool, make_input: Callable[[], tuple[Path, str]], out_dir: Path, method: str, preset: str,
+                 options: dict, seed: int = 0, sfm_cache: Path | None = None) -> dict[str, Any] | None:
+    """A suite's one case. run: run it unless a finished run of the same request is in out_dir (make_input
+    is called only then, giving the input folder and eval split). Otherwise only a finished run, or None."""
+    if not run:
+        return finished_run(out_dir, method, preset, options, seed)
+    if done := finished_run(out_dir, method, preset, options, seed):
+        return done
+    inp, split = make_input()
+    return run_reconstruct(inp, out_dir, method, preset, options, split, seed=seed, sfm_cache=sfm_cache,
+                           reuse=False)
 
 
 def _read(p: Path) -> dict | None:

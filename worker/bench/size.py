@@ -8,12 +8,11 @@ from typing import Any
 
 from worker.bench.common import (
     datasets_dir,
-    finished_run,
     pick,
     plt,
     quick_lego,
     row_from,
-    run_reconstruct,
+    run_or_reuse,
     write_rows,
 )
 from worker.bench.speed_accuracy import DATASETS
@@ -41,12 +40,13 @@ def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
             chosen = ds in want_sets and method in want_methods and not charts_only
             runs = [(f"{ds}-{method}-{opt}-{v}", "balanced", {**base, opt: v}, f"{opt}={v}") for v in values]
             runs.append((f"{ds}-{method}-auto", "auto", base, "auto"))
+            def make_input(rel: str = rel, split: str = split) -> tuple[Path, str]:
+                return (quick_lego(out / "quick-lego") if quick else root / rel), split
+
             for name, preset, opts, cond in runs:
-                if chosen:
-                    inp = quick_lego(out / "quick-lego") if quick else root / rel
-                    run = run_reconstruct(inp, out / "runs" / name, method, preset, opts, split,
-                                          sfm_cache=out / "sfm-cache")
-                elif not (run := finished_run(out / "runs" / name, method, preset, opts, 0)):
+                run = run_or_reuse(chosen, make_input, out / "runs" / name, method, preset, opts,
+                                   sfm_cache=out / "sfm-cache")
+                if run is None:
                     continue
                 rows.append(row_from(run, suite="size", dataset=ds, method=method, preset=preset, condition=cond,
                                      seed=0))

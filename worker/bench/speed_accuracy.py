@@ -9,12 +9,11 @@ from typing import Any
 
 from worker.bench.common import (
     datasets_dir,
-    finished_run,
     pick,
     plt,
     quick_lego,
     row_from,
-    run_reconstruct,
+    run_or_reuse,
     write_rows,
 )
 
@@ -52,12 +51,15 @@ def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | Non
         rel, split = DATASETS[case["dataset"]]
         run_dir = out / "runs" / f"{case['dataset']}-{case['method']}-{case['preset']}"
         opts = {k: v for k, v in case["options"].items() if not (k == "export_mesh" and case["method"] != "nerf")}
-        if not charts_only and case["dataset"] in want[0] and case["method"] in want[1] \
-                and case["preset"] in want[2]:
-            inp = quick_lego(out / "quick-lego") if quick else root / rel
-            run = run_reconstruct(inp, run_dir, case["method"], case["preset"], opts, split,
-                                  sfm_cache=out / "sfm-cache")
-        elif not (run := finished_run(run_dir, case["method"], case["preset"], opts, 0)):
+        chosen = not charts_only and case["dataset"] in want[0] and case["method"] in want[1] \
+            and case["preset"] in want[2]
+
+        def make_input(rel: str = rel, split: str = split) -> tuple[Path, str]:
+            return (quick_lego(out / "quick-lego") if quick else root / rel), split
+
+        run = run_or_reuse(chosen, make_input, run_dir, case["method"], case["preset"], opts,
+                           sfm_cache=out / "sfm-cache")
+        if run is None:
             continue
         rows.append(row_from(run, suite="speed-accuracy", dataset=case["dataset"], method=case["method"],
                              preset=case["preset"], condition="default", seed=0))

@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from worker.bench.common import datasets_dir, finished_run, pick, plt, row_from, run_reconstruct, write_rows
+from worker.bench.common import datasets_dir, pick, plt, row_from, run_or_reuse, write_rows
 
 QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
 
@@ -98,14 +98,14 @@ def run_stability_bench(out: Path, quick: bool = False, methods: str | None = No
             seed = cond.get("seed", 0)
             tag = f"{method}-{cond['name']}-{seed}"
             opts = dict(QUICK_OPTIONS) if quick else {}
-            if method not in chosen or charts_only:
-                if not (run := finished_run(out / "runs" / tag, method, "preview", opts, seed)):
-                    continue
-            else:
-                rng = np.random.default_rng(1000 + i)
-                inp, split = make_input(cond, out / "inputs" / tag, quick, rng)
-                run = run_reconstruct(inp, out / "runs" / tag, method, "preview", opts, split, seed=seed,
-                                      sfm_cache=out / "sfm-cache")
+
+            def inputs(cond: dict[str, Any] = cond, tag: str = tag, i: int = i) -> tuple[Path, str]:
+                return make_input(cond, out / "inputs" / tag, quick, np.random.default_rng(1000 + i))
+
+            run = run_or_reuse(method in chosen and not charts_only, inputs, out / "runs" / tag, method, "preview",
+                               opts, seed=seed, sfm_cache=out / "sfm-cache")
+            if run is None:
+                continue
             rows.append(row_from(run, suite="stability", dataset="nerf_synthetic_lego" if "images" not in cond
                                  else cond["images"], method=method, preset="preview", condition=cond["name"],
                                  seed=seed))
