@@ -82,3 +82,37 @@ def test_a_finished_run_is_reused_only_for_the_same_request(tmp_path):
     assert finished_run(tmp_path, "nerf", "preview", {"max_seconds": 5}, 0) is None
     (tmp_path / "report.json").write_text(json.dumps({**report, "status": "running"}))  # killed mid-run: rerun
     assert finished_run(tmp_path, "gaussians", "preview", {"max_seconds": 5}, 0) is None
+
+
+def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path):
+    import dataclasses
+
+    from worker.bench.common import finished_run, request_config
+
+    want = request_config("gaussians", "auto", {}, 0)
+    assert want["preset"] == "auto" and want["refine_frac"] > 0
+    report = {"status": "succeeded", "method": "gaussians", "preset": "auto", "options": {}, "seed": 0}
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "report.json").write_text(json.dumps(report))
+
+    def with_config(cfg: dict) -> dict | None:
+        (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"psnr": 30.0, "config": cfg}))
+        return finished_run(tmp_path, "gaussians", "auto", {}, 0)
+
+    assert with_config(want) is not None
+    assert with_config({**want, "grow_min_db": want["grow_min_db"] * 2}) is None  # the preset changed since
+    # a field added since the run, at the default that keeps the old behaviour, is the same run...
+    from worker.gaussians.config import GaussiansConfig
+
+    old = {k: v for k, v in want.items() if k != "refine_frac"}
+    assert with_config(old) is None  # ...but auto's refine_frac is not the default: auto changed
+    balanced = request_config("gaussians", "balanced", {}, 0)
+    assert dataclasses.asdict(GaussiansConfig())["refine_frac"] == balanced["refine_frac"] == 0
+    report["preset"] = "balanced"
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    (tmp_path / "eval" / "metrics.json").write_text(json.dumps(
+        {"psnr": 30.0, "config": {k: v for k, v in balanced.items() if k != "refine_frac"}}))
+    assert finished_run(tmp_path, "gaussians", "balanced", {}, 0) is not None
+    # a nerf run records the unsized request config in its report
+    nerf = request_config("nerf", "auto", {}, 3)
+    assert nerf["seed"] == 3 and nerf["preset"] == "auto"

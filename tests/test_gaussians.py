@@ -335,13 +335,62 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     tr._gate_growth(f)
     assert tr.growth["stopped"] is None and tr.budget > tr.n
     assert not tr._plateau(f)  # still growing: no early stop yet
-    # ...and one that gained < grow_min_db freezes the count where it is
+    # ...one that gained < grow_min_db is a miss (a single evaluation is noisy), and a round that pays again
+    # clears it...
+    assert cfg.grow_patience == 2
+    tr.curve.append({"t": t_full + 40, "psnr": 25.8, "n_gaussians": 490})
+    tr._gate_growth(f)
+    assert tr.growth["stopped"] is None and tr.growth["misses"] == 1
+    tr.curve.append({"t": t_full + 50, "psnr": 26.0, "n_gaussians": 495})
+    tr._gate_growth(f)
+    assert tr.growth["stopped"] is None and tr.growth["misses"] == 0
+    # ...and two in a row freeze the count where it is
+    tr.curve.append({"t": t_full + 55, "psnr": 26.0 + cfg.grow_min_db / 3, "n_gaussians": 497})
+    tr._gate_growth(f)
+    assert tr.growth["stopped"] is None
     tr.curve.append({"t": t_full + 60, "psnr": 26.0 + cfg.grow_min_db / 2, "n_gaussians": 500})
     tr._gate_growth(f + 30 / cfg.max_seconds)
     assert tr.growth["stopped"] == "psnr" and tr.budget == tr.n and tr.growth["gain_db"] < cfg.grow_min_db
+    # what is left is refinement, over refine_frac of the time growth took, the schedules compressed into it
+    t0, f0, t1 = tr.refine
+    assert t1 == pytest.approx(t0 * (1 + cfg.refine_frac)) and tr.growth["refine_until"] == pytest.approx(t1)
+    tr.elapsed = (t0 + t1) / 2
+    assert tr.frac() == pytest.approx((f0 + 1) / 2)
+    tr.elapsed = t1
+    assert tr.frac() == 1.0
+    # a count stopped by the ceiling is still wanting: no refinement window, it trains on to a plateau
+    tr2 = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr2.fresh()
+    tr2.budget = tr2.n
+    tr2.curve = [{"t": t_full, "psnr": 25.0, "n_gaussians": tr2.n}, {"t": t_full + 30, "psnr": 26.0, "n_gaussians": tr2.n}]
+    tr2._gate_growth(f)
+    assert tr2.growth["stopped"] == "budget" and tr2.refine is None
     # the plateau check is live from then on (three more evaluations with no gain stop the run)
     tr.curve += [{"t": t_full + 60 + 30 * i, "psnr": 26.05, "n_gaussians": 500} for i in range(1, 4)]
     assert tr._plateau(f + 120 / cfg.max_seconds)
+
+
+def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, datasets, ext):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
+    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.1, "sh_up_fracs": (0.0, 0.0, 0.0)})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    with torch.no_grad():
+        tr.params["opacities"].fill_(2.0)
+        tr.params["shN"].copy_(torch.randn_like(tr.params["shN"]) * 0.5)  # strong view-dependent colour
+    # held-out views that show the view dependence: no band can go
+    tr.eval_gt = [torch.from_numpy(tr.render_np(c, 3)) for c in tr.eval_cams]
+    tr.prune_sh()
+    assert tr.sh_pruning["to"] == 3 and tr.params["shN"].shape[1] == 15 and tr.sh_cap is None
+    # held-out views with view-independent colour: every band goes, and the exports carry none
+    tr.eval_gt = [torch.from_numpy(tr.render_np(c, 0)) for c in tr.eval_cams]
+    tr.prune_sh()
+    assert tr.sh_pruning == {"from": 3, "to": 0, "cost_db": tr.sh_pruning["cost_db"], "bar_db": 0.1}
+    assert tr.sh_pruning["cost_db"] < 0.1 and tr.params["shN"].shape[1] == 0 and tr.sh_degree(1.0) == 0
+    assert tr.opt.m["shN"].shape == tr.params["shN"].shape
+    tr.render_np(tr.eval_cams[0])  # renders at degree 0 from the truncated model
 
 
 def test_nan_loss_raises_training_diverged(tmp_path, datasets, ext):

@@ -80,6 +80,40 @@ def _child(kw: dict[str, Any], q) -> None:
     q.put("done")
 
 
+def request_config(method: str, preset: str, options: dict | None, seed: int) -> dict[str, Any] | None:
+    """The trainer's config for a request before it is sized to a scene (JSON-normal): a run made with another
+    definition of the same preset name is not the same run."""
+    import dataclasses
+
+    opts = dict(options or {})
+    if method == "gaussians":
+        from worker.gaussians.config import make_config
+    elif method == "nerf":
+        from worker.nerf import make_config
+    else:
+        return None
+    try:
+        cfg = make_config(preset, opts)
+    except (KeyError, ValueError):
+        return None
+    if opts.get("seed") is None and hasattr(cfg, "seed") and seed:
+        cfg = dataclasses.replace(cfg, seed=int(seed))
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _same_config(have: dict, want: dict, method: str) -> bool:
+    """A field added to the config since the run was made counts as the same when its value now is the
+    field's default (new fields default to the old behaviour)."""
+    import dataclasses
+
+    if method == "gaussians":
+        from worker.gaussians.config import GaussiansConfig as C
+    else:
+        from worker.nerf import NerfConfig as C
+    defaults = json.loads(json.dumps(dataclasses.asdict(C())))
+    return all(have[k] == v if k in have else v == defaults.get(k) for k, v in want.items())
+
+
 def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, seed: int) -> dict | None:
     """A run already in out_dir with the same request (a suite resumes where it stopped; results are
     committed, so a suite can be completed over several sessions). None when it must run."""
@@ -89,6 +123,14 @@ def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, 
     same = (report.get("method"), report.get("preset"), report.get("options") or {}, report.get("seed", 0)) == \
         (method, preset, dict(options or {}), seed)
     if not same or (report["status"] == "succeeded" and not metrics):
+        return None
+    # the preset's definition must not have changed since (older runs: the config their metrics recorded;
+    # a gaussians config is not sized to the scene, so it compares as it is)
+    want = request_config(method, preset, options, seed)
+    have = report.get("request_config")
+    if have is None and method == "gaussians" and metrics:
+        have = metrics.get("config")
+    if want is not None and have is not None and not _same_config(have, want, method):
         return None
     return {"report": report, "metrics": metrics or {}, "wall_seconds": report.get("wall_seconds"), "reused": True}
 
@@ -121,6 +163,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     report = _read(out_dir / "report.json") or {"status": "failed", "error": {"code": "TIMEOUT"}}
     if report.get("status") in ("succeeded", "failed"):  # the run's wall time, kept for a later resume
         report["wall_seconds"] = wall
+        report["request_config"] = request_config(method, preset, options, seed)
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}

@@ -68,7 +68,12 @@ def chart(rows: list[dict[str, Any]], out: Path) -> None:
             if r["preset"] == "auto":
                 ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5,
                            label=f"{key[0][:12]} {key[1]} auto")
-    ax.set(xlabel="model MB", ylabel="held-out PSNR (dB)", xscale="log", title="size vs accuracy")
+    ax.set(xlabel="model MB (log scale)", ylabel="held-out PSNR (dB)", xscale="log",
+           title="size vs accuracy: fixed budgets (balanced) and auto")
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()

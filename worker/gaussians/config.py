@@ -23,6 +23,13 @@ class GaussiansConfig:
     # evaluation at full resolution and freezes the count where a round of growth gained < grow_min_db
     growth: str = "schedule"
     grow_min_db: float = 0.1
+    grow_patience: int = 1  # consecutive rounds under grow_min_db that freeze the count (one eval is noisy)
+    # once growth stops paying (growth.stopped psnr), refine for this fraction of the time growth took, the
+    # rest of the schedules (learning-rate decay, SSIM, SH bands) compressed into it; 0 = the budget's schedule
+    refine_frac: float = 0.0
+    # after training, drop the top SH bands while the held-out subset loses < sh_prune_db (0 = keep them all):
+    # view-dependent colour is kept only where the scene shows it
+    sh_prune_db: float = 0.0
     init_random: int = 30_000  # random points inside the cameras' frustums when the scene has none
     init_extent: float = 0.7  # random init inside ± init_extent × scene radius
     init_color: str = "gray"  # gray (0.5 ± noise: fog that starts neutral) | random
@@ -88,12 +95,16 @@ PRESETS: dict[str, GaussiansConfig] = {
         preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
-    # sizes the model from the scene and stops when held-out PSNR stops improving
     # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
-    # improves and stops at a plateau; max_seconds is a cap, under half of quality's
+    # improves (two rounds in a row under 0.1 dB freeze it), refines for a third of the time growth took once
+    # growth stops paying (a count that hit the ceiling trains on to a plateau) and keeps only the SH bands
+    # worth 0.2 dB held-out (auto's target is 0.3 dB off the best fixed preset; compaction may spend up to 0.2
+    # of it); max_seconds is a cap, under half of quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
-        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, init_random=10_000, early_stop=True,
+        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_patience=2,
+        refine_frac=0.33, sh_prune_db=0.2,
+        init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),
 }

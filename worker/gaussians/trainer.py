@@ -306,9 +306,17 @@ class Trainer:
         self.eval_cams = [test[i * len(test) // k].scaled(self.base) if self.base != 1 else test[i * len(test) // k]
                           for i in range(k)] if k else []
         self.eval_gt: list[torch.Tensor] | None = None
+        self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
+        self.sh_cap: int | None = None  # SH degree kept after pruning
+        self.sh_pruning: dict[str, Any] | None = None
 
     # -- schedules
     def frac(self) -> float:
+        """Progress through the schedules, 0..1. In a refinement window (refine_frac) the rest of the schedule
+        is compressed into the window."""
+        if self.refine is not None:
+            t0, f0, t1 = self.refine
+            return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
         f = self.elapsed / max(self.cfg.max_seconds, 1e-9)
         if self.cfg.max_steps:
             f = max(f, self.step / self.cfg.max_steps)
@@ -328,7 +336,7 @@ class Trainer:
         for i, start in enumerate(self.cfg.sh_up_fracs[: self.cfg.sh_degree]):
             if f >= start:
                 d = i + 1
-        return d
+        return d if self.sh_cap is None else min(d, self.sh_cap)
 
     def lr_means(self, f: float) -> float:
         return self.cfg.lr_means * self.extent * (0.01 ** f)
@@ -368,7 +376,7 @@ class Trainer:
                 "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "cpu_seconds": self.cpu_seconds,
                 "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
-                "growth": self.growth, "version": 1}
+                "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -385,6 +393,8 @@ class Trainer:
         self.cpu_seconds = float(st.get("cpu_seconds", 0.0))
         self.budget = int(st.get("budget", self.budget))
         self.growth = dict(st.get("growth", self.growth))
+        self.refine = tuple(st["refine"]) if st.get("refine") else None
+        self.sh_cap = st.get("sh_cap")
         self.resumed_from = self.step
 
     def checkpoint(self) -> None:
@@ -523,7 +533,8 @@ class Trainer:
         while True:
             f = self.frac()
             if f >= 1.0:
-                stopped = "max_steps" if cfg.max_steps and self.step >= cfg.max_steps else "budget"
+                stopped = "max_steps" if cfg.max_steps and self.step >= cfg.max_steps else \
+                    "refined" if self.refine is not None else "budget"
                 break
             ctx.check_cancel()
             if self.elapsed >= next_eval:
@@ -561,6 +572,8 @@ class Trainer:
         if not self.growth["stopped"]:
             self.growth.update(stopped="schedule", n=self.n)
         psnr_now = self.eval_subset() if (not self.curve or self.curve[-1]["step"] != self.step) else psnr_now
+        if cfg.sh_prune_db > 0:
+            self.prune_sh()
         self.checkpoint()
         return self.finish()
 
@@ -580,10 +593,64 @@ class Trainer:
             return
         full_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
         gain = cur["psnr"] - prev["psnr"]
-        if full_res and cur["n_gaussians"] > prev["n_gaussians"] and gain < c.grow_min_db:
+        if not (full_res and cur["n_gaussians"] > prev["n_gaussians"]):
+            return
+        if gain >= c.grow_min_db:
+            self.growth["misses"] = 0
+            return
+        # a round that did not pay; the count freezes after grow_patience of them in a row (a single held-out
+        # evaluation dips for reasons of its own: the newest gaussians have not settled yet)
+        self.growth["misses"] = self.growth.get("misses", 0) + 1
+        if self.growth["misses"] >= c.grow_patience:
             self.budget = self.n
             self.growth.update(stopped="psnr", n=self.n, t=cur["t"], gain_db=round(gain, 4),
                                grew_from=prev["n_gaussians"])
+            self._start_refine(f, cur["t"])
+
+    def _start_refine(self, f: float, t: float) -> None:
+        """Growth stopped paying, so the model has the capacity the scene needs and what is left is polish:
+        give it refine_frac of the time growth took (never past the budget) instead of the rest of the
+        budget. (A count stopped by the ceiling is still wanting: it trains on to a plateau.)"""
+        c = self.cfg
+        if c.refine_frac <= 0 or self.refine is not None:
+            return
+        end = min(c.max_seconds, t * (1.0 + c.refine_frac))
+        self.refine = (t, f, end)
+        self.growth["refine_until"] = round(end, 3)
+
+    @torch.no_grad()
+    def prune_sh(self) -> None:
+        """Drops the top SH bands while the held-out subset loses less than sh_prune_db against the full
+        degree (the loss is measured, not guessed). The SH bands are zero-mean over the sphere, so the kept
+        colour is the least-squares view-independent part."""
+        deg = self.sh_degree(self.frac())
+        if deg == 0 or not self.eval_cams:
+            return
+        if self.eval_gt is None:
+            self.eval_subset()
+
+        def subset_psnr(d: int) -> float:
+            return float(np.mean([psnr(torch.from_numpy(self.render_np(c, d)), gt)
+                                  for c, gt in zip(self.eval_cams, self.eval_gt, strict=True)]))
+
+        with self.timer("sh_prune"):
+            full = subset_psnr(deg)
+            keep, cost = deg, 0.0
+            for d in range(deg - 1, -1, -1):
+                loss = full - subset_psnr(d)
+                if loss >= self.cfg.sh_prune_db:
+                    break
+                keep, cost = d, loss
+        self.sh_pruning = {"from": deg, "to": keep, "cost_db": round(cost, 4), "bar_db": self.cfg.sh_prune_db}
+        if keep == deg:
+            return
+        k = (keep + 1) ** 2 - 1
+        shN = self.params["shN"].detach()[:, :k].contiguous().requires_grad_(True)
+        self.params["shN"] = shN
+        self.opt.params = self.params
+        self.opt.m["shN"] = self.opt.m["shN"][:, :k].contiguous()
+        self.opt.v["shN"] = self.opt.v["shN"][:, :k].contiguous()
+        self.sh_cap = keep
 
     def _plateau(self, f: float) -> bool:
         c = self.cfg
@@ -678,7 +745,7 @@ class Trainer:
             # how much of the machine the run actually got when other processes share it
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
-            "growth": self.growth,
+            "growth": self.growth, "sh_pruning": self.sh_pruning,
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,

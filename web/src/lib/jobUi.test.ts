@@ -15,5 +15,10 @@ describe("why training stopped and how big the model grew", () => {
     expect(growthNote({ sizing, growth: { stopped: "budget", n: 127000 } })).toContain("grew to the ceiling 128,000");
     expect(growthNote({ sizing: { from: "sfm_points", budget: 60000 }, growth: { stopped: "schedule" } })).toContain("SfM points");
     expect(growthNote({ psnr: 30 })).toBeNull();
+    const pruned = growthNote({ sizing, growth: { stopped: "psnr", n: 93000, gain_db: 0.02, refine_until: 262.4 },
+      sh_pruning: { from: 3, to: 1, cost_db: 0.06 } });
+    expect(pruned).toContain("refined until 262 s");
+    expect(pruned).toContain("SH degree 3 → 1");
+    expect(stopReason({ stopped_because: "refined" })).toContain("refinement");
   });
 });

@@ -37,6 +37,7 @@ const STOP_REASONS: Record<string, string> = {
   plateau: "held-out PSNR stopped improving (plateau)",
   budget: "the time budget ran out",
   max_steps: "the step limit was reached",
+  refined: "the refinement window after growth stopped ended",
 };
 
 /** Why training ended, in words (the trainer's `stopped_because`). */
@@ -47,12 +48,18 @@ export function stopReason(m: Record<string, unknown>): string | null {
 
 /** How the model's size was decided (gaussians: `sizing` and `growth`). */
 export function growthNote(m: Record<string, unknown>): string | null {
-  const g = m.growth as { stopped?: string; n?: number; gain_db?: number } | undefined;
+  const g = m.growth as { stopped?: string; n?: number; gain_db?: number; refine_until?: number } | undefined;
   const sz = m.sizing as { from?: string; budget?: number } | undefined;
   if (!g || !sz) return null;
   const from = { sfm_points: "SfM points", pixels_per_view: "pixels per view", max_gaussians: "max_gaussians option", max_budget: "the preset's ceiling" }[sz.from ?? ""] ?? sz.from;
   const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from})`;
-  if (g.stopped === "psnr") return `growth stopped at ${g.n?.toLocaleString("en-US")}: a round gained only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
-  if (g.stopped === "budget") return `grew to the ${cap}`;
-  return `grew on schedule; ${cap}`;
+  const sh = m.sh_pruning as { from?: number; to?: number; cost_db?: number } | undefined;
+  const refine = g.refine_until ? `; refined until ${Math.round(g.refine_until)} s` : "";
+  const bands = sh && sh.to !== undefined && sh.to < (sh.from ?? 0)
+    ? `; SH degree ${sh.from} → ${sh.to} (the dropped bands cost ${sh.cost_db?.toFixed(2)} dB held-out)`
+    : "";
+  let note = `grew on schedule; ${cap}`;
+  if (g.stopped === "psnr") note = `growth stopped at ${g.n?.toLocaleString("en-US")}: a round gained only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
+  else if (g.stopped === "budget") note = `grew to the ${cap}`;
+  return note + refine + bands;
 }
