@@ -152,6 +152,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     q = ctx.Queue()
     kw = {"input_path": Path(input_path), "out_dir": Path(out_dir), "method": method, "preset": preset,
           "options": dict(options or {}), "eval_split": eval_split, "seed": seed, "sfm_cache": sfm_cache}
+    req = request_config(method, preset, options, seed)  # the definition the run starts with
     t0 = time.perf_counter()
     p = ctx.Process(target=_child, args=(kw, q))
     p.start()
@@ -163,7 +164,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     report = _read(out_dir / "report.json") or {"status": "failed", "error": {"code": "TIMEOUT"}}
     if report.get("status") in ("succeeded", "failed"):  # the run's wall time, kept for a later resume
         report["wall_seconds"] = wall
-        report["request_config"] = request_config(method, preset, options, seed)
+        report["request_config"] = req
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
