@@ -116,3 +116,10 @@ def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path
     # a nerf run records the unsized request config in its report
     nerf = request_config("nerf", "auto", {}, 3)
     assert nerf["seed"] == 3 and nerf["preset"] == "auto"
+
+
+def test_the_machine_score_is_a_rate_of_the_fixed_workload():
+    from worker.bench.common import machine_score
+
+    a = machine_score(seconds=0.2)
+    assert a["workload"].startswith("gaussians 20k 256px sh3") and a["steps_per_second"] > 0

@@ -38,6 +38,47 @@ def machine_info() -> dict[str, Any]:
             "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
+_SCORE: dict[str, Any] | None = None
+
+
+def machine_score(seconds: float = 3.0) -> dict[str, Any]:
+    """Steps per second of a fixed gaussians workload (20k synthetic gaussians, 256×256, SH 3, render and
+    backward on the native CPU kernels, or gsplat on a GPU): the CPU model string of these VMs names no model,
+    so rows from different machines compare through this figure."""
+    import numpy as np
+    import torch
+
+    from worker.gaussians import backends as B
+
+    backend = B.pick_backend("auto")
+    if backend == "cpu":
+        from worker.context import free_cores
+        from worker.gaussians import _ext
+
+        _ext.load().set_num_threads(max(1, free_cores()))
+    dev = "cuda" if backend == "cuda" else "cpu"
+    g = torch.Generator().manual_seed(0)
+    n = 20_000
+    params = {"means": torch.randn(n, 3, generator=g) * 0.6, "quats": torch.randn(n, 4, generator=g),
+              "scales": torch.log(torch.rand(n, 3, generator=g) * 0.05 + 0.005),
+              "opacities": torch.randn(n, generator=g), "sh0": torch.randn(n, 1, 3, generator=g) * 0.5,
+              "shN": torch.randn(n, 15, 3, generator=g) * 0.2}
+    params = {k: v.to(dev).requires_grad_(True) for k, v in params.items()}
+    vm = np.eye(4, dtype=np.float32)
+    vm[2, 3] = 3.0
+    cam = B.CamT(torch.tensor(vm, device=dev), 220.0, 220.0, 128.0, 128.0, 256, 256)
+    bg = torch.zeros(3, device=dev)
+    steps, t0 = 0, time.perf_counter()
+    while steps < 2 or time.perf_counter() - t0 < seconds:
+        img, _ = B.render(params, cam, backend, bg, 3)
+        img.sum().backward()
+        for v in params.values():
+            v.grad = None
+        steps += 1
+    return {"workload": f"gaussians 20k 256px sh3 {backend}",
+            "steps_per_second": round(steps / (time.perf_counter() - t0), 2)}
+
+
 def datasets_dir() -> Path:
     from worker.datasets import datasets_dir as d
 
@@ -153,6 +194,9 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     kw = {"input_path": Path(input_path), "out_dir": Path(out_dir), "method": method, "preset": preset,
           "options": dict(options or {}), "eval_split": eval_split, "seed": seed, "sfm_cache": sfm_cache}
     req = request_config(method, preset, options, seed)  # the definition the run starts with
+    global _SCORE
+    if _SCORE is None:  # once per suite, before its first run, while the machine is quiet
+        _SCORE = {**machine_info(), "score": machine_score()}
     t0 = time.perf_counter()
     p = ctx.Process(target=_child, args=(kw, q))
     p.start()
@@ -165,6 +209,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     if report.get("status") in ("succeeded", "failed"):  # the run's wall time, kept for a later resume
         report["wall_seconds"] = wall
         report["request_config"] = req
+        report["machine"] = _SCORE
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
