@@ -121,18 +121,26 @@ def _child(kw: dict[str, Any], q) -> None:
     q.put("done")
 
 
+def _config_api(method: str) -> tuple[Callable[..., Any], type]:
+    """A method's (make_config, config dataclass)."""
+    if method == "gaussians":
+        from worker.gaussians.config import GaussiansConfig, make_config
+
+        return make_config, GaussiansConfig
+    from worker.nerf import NerfConfig, make_config
+
+    return make_config, NerfConfig
+
+
 def request_config(method: str, preset: str, options: dict | None, seed: int) -> dict[str, Any] | None:
     """The trainer's config for a request before it is sized to a scene (JSON-normal): a run made with another
     definition of the same preset name is not the same run."""
     import dataclasses
 
     opts = dict(options or {})
-    if method == "gaussians":
-        from worker.gaussians.config import make_config
-    elif method == "nerf":
-        from worker.nerf import make_config
-    else:
+    if method not in ("gaussians", "nerf"):
         return None
+    make_config, _ = _config_api(method)
     try:
         cfg = make_config(preset, opts)
     except (KeyError, ValueError):
@@ -147,11 +155,8 @@ def _same_config(have: dict, want: dict, method: str) -> bool:
     field's default (new fields default to the old behaviour)."""
     import dataclasses
 
-    if method == "gaussians":
-        from worker.gaussians.config import GaussiansConfig as C
-    else:
-        from worker.nerf import NerfConfig as C
-    defaults = json.loads(json.dumps(dataclasses.asdict(C())))
+    _, config_class = _config_api(method)
+    defaults = json.loads(json.dumps(dataclasses.asdict(config_class())))
     return all(have[k] == v if k in have else v == defaults.get(k) for k, v in want.items())
 
 

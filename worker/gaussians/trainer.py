@@ -473,16 +473,19 @@ class Trainer:
                         self.sh_degree(self.frac()) if sh_degree is None else sh_degree)
         return img.clamp(0, 1).cpu().numpy()
 
+    def subset_psnr(self, sh_degree: int | None = None) -> float:
+        """Mean PSNR over the held-out subset (at the schedule's SH degree unless one is given)."""
+        if self.eval_gt is None:
+            self.eval_gt = [torch.from_numpy(load_image(c, self.scene.background, (c.width, c.height)))
+                            for c in self.eval_cams]
+        return float(np.mean([psnr(torch.from_numpy(self.render_np(c, sh_degree)), gt)
+                              for c, gt in zip(self.eval_cams, self.eval_gt, strict=True)]))
+
     def eval_subset(self) -> float | None:
         if not self.eval_cams:
             return None
         t0 = time.perf_counter()
-        if self.eval_gt is None:
-            self.eval_gt = [torch.from_numpy(load_image(c, self.scene.background, (c.width, c.height)))
-                            for c in self.eval_cams]
-        vals = [psnr(torch.from_numpy(self.render_np(c)), gt) for c, gt in zip(self.eval_cams, self.eval_gt,
-                                                                                strict=True)]
-        val = float(np.mean(vals))
+        val = self.subset_psnr()
         self.curve.append({"t": round(self.elapsed, 3), "step": self.step, "psnr": val, "n_gaussians": self.n})
         self.timer.add("eval", time.perf_counter() - t0)
         return val
@@ -626,18 +629,13 @@ class Trainer:
         deg = self.sh_degree(self.frac())
         if deg == 0 or not self.eval_cams:
             return
-        if self.eval_gt is None:
-            self.eval_subset()
-
-        def subset_psnr(d: int) -> float:
-            return float(np.mean([psnr(torch.from_numpy(self.render_np(c, d)), gt)
-                                  for c, gt in zip(self.eval_cams, self.eval_gt, strict=True)]))
-
         with self.timer("sh_prune"):
-            full = subset_psnr(deg)
+            # the evaluation at this step (the loop's last) already measured the full degree
+            last = self.curve[-1] if self.curve else None
+            full = last["psnr"] if last and last["step"] == self.step else self.subset_psnr(deg)
             keep, cost = deg, 0.0
             for d in range(deg - 1, -1, -1):
-                loss = full - subset_psnr(d)
+                loss = full - self.subset_psnr(d)
                 if loss >= self.cfg.sh_prune_db:
                     break
                 keep, cost = d, loss
