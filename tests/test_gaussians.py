@@ -445,3 +445,22 @@ def test_cuda_backend_dispatch(monkeypatch):
     monkeypatch.setitem(sys.modules, "gsplat", None)  # import gsplat -> ImportError
     with pytest.raises(RuntimeError, match="gsplat"):
         B.render(_params(5), cam, "cuda", torch.ones(3), 0)
+
+
+def test_known_poses_start_from_triangulated_points(tmp_path, datasets):
+    """Known poses, no SfM points: the gaussians start on points triangulated from the training views (the
+    budget still comes from pixels); init_points="random" keeps the frustum fog."""
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=20, n_test=1)
+    tr = Trainer(scene, tmp_path / "tri", make_config("balanced"), StageContext(out_dir=tmp_path, threads=2))
+    assert tr.init["from"] == "triangulated" and tr.init["points"] >= 300
+    assert tr.sizing["from"] != "sfm_points"
+    tr.fresh()
+    assert tr.n == tr.init["points"]
+    means = tr.params["means"].detach().numpy()
+    assert np.abs(means).max() < scene.radius  # on the object, not spread through the frustums
+    rnd = Trainer(scene, tmp_path / "rnd", make_config("balanced", {"init_points": "random", "init_random": 800}),
+                  StageContext(out_dir=tmp_path, threads=2))
+    assert rnd.init == {"from": "random", "points": 800}
+    assert not (tmp_path / "rnd" / "points").exists()

@@ -265,3 +265,64 @@ def test_known_poses_skip_sfm_but_write_the_model(tmp_path):
     c = scene.cameras[0]
     C = rec.find_image_with_name(c.name).projection_center()
     assert np.allclose(C, (scene.to_input @ np.append(c.c2w_np[:3, 3], 1))[:3], atol=1e-4)
+
+
+def _ring_cameras(n: int, radius: float = 3.0):
+    """n cameras on a horizontal ring, each looking at the origin (OpenCV axes)."""
+    from worker.scene import Camera
+
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        centre = np.array([radius * np.cos(a), radius * np.sin(a), 0.0])
+        z = -centre / np.linalg.norm(centre)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        c2w = np.eye(4)
+        c2w[:3, :3] = np.stack([x, y, z], axis=1)
+        c2w[:3, 3] = centre
+        cams.append(Camera(f"{i:03d}.png", "", 64, 64, 50, 50, 32, 32, c2w.tolist()))
+    return cams
+
+
+def test_pose_neighbours_pair_adjacent_views_and_never_opposite_ones():
+    from worker.sfm.triangulate import neighbor_pairs
+
+    n, k = 24, 4
+    pairs = neighbor_pairs(_ring_cameras(n), k)
+    gaps = {min((j - i) % n, (i - j) % n) for i, j in pairs}
+    assert gaps == {1, 2}  # each view with its two neighbours on either side
+    assert all((min(i, (i + 1) % n), max(i, (i + 1) % n)) in pairs for i in range(n))
+    assert len(pairs) == n * k // 2
+
+
+def test_points_triangulated_from_known_poses_lie_on_the_object(tmp_path):
+    """Lego's known poses, 20 training views, no SfM: the points land on the model (inside its bounding box,
+    in front of the cameras), reproject within a pixel, never use a test view, and are cached by key."""
+    from worker.scene import load_transforms
+    from worker.sfm.triangulate import TriangulateConfig, triangulate_known
+
+    full = load_transforms(D / "nerf_synthetic_lego")
+    train = sorted(full.train, key=lambda c: c.name)[::5][:20]
+    full.cameras = train + full.test[:5]
+    cache = tmp_path / "cache"
+    pts, cols, rep = triangulate_known(full, tmp_path / "a", TriangulateConfig(), ctx_for(tmp_path), cache=cache)
+    assert rep["used"] and rep["views"] == 20 and len(pts) >= TriangulateConfig().min_points
+    pairs = (tmp_path / "a" / "pairs.txt").read_text().split()
+    assert set(pairs) <= {str(Path(c.image_path).resolve().relative_to(Path(train[0].image_path).resolve()
+                                                                          .parent)) for c in train}
+    assert rep["mean_reproj_error"] < 1.0
+    # lego's model fits in about [-0.7, 0.7] x [-1.2, 1.2] x [-0.4, 1.1] in its input (Blender) frame
+    inp = pts @ full.to_input[:3, :3].T + full.to_input[:3, 3]
+    inside = (np.abs(inp[:, 0]) < 0.8) & (np.abs(inp[:, 1]) < 1.3) & (inp[:, 2] > -0.5) & (inp[:, 2] < 1.2)
+    assert inside.mean() > 0.97, inside.mean()
+    assert cols.shape == pts.shape and cols.dtype == np.uint8
+    # the same views again: read from the scene's cache, not recomputed
+    pts2, _, rep2 = triangulate_known(full, tmp_path / "b", TriangulateConfig(), ctx_for(tmp_path), cache=cache)
+    assert rep2["reused"].startswith(str(cache)) and np.array_equal(pts, pts2)
+    # one view fewer: a new key
+    full.cameras = train[1:]
+    _, _, rep3 = triangulate_known(full, tmp_path / "c", TriangulateConfig(min_points=10), ctx_for(tmp_path),
+                                   cache=cache)
+    assert "reused" not in rep3 and rep3["key"] != rep["key"]

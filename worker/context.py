@@ -49,6 +49,7 @@ class StageContext:
     on_event: Callable[[str, dict[str, Any]], None] | None = None
     warnings: list[Warning_] = field(default_factory=list)
     resume: bool = True  # resume from checkpoints under out_dir when present
+    scene_cache: Path | None = None  # a folder shared by the jobs of one scene (SfM, triangulated points)
     _last_cancel_poll: float = 0.0
 
     def begin(self, stage: str) -> None:

@@ -52,6 +52,8 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
         "stages": [], "warnings": [], "status": "running", "error": None,
     }
     t_all = time.perf_counter()
+    if req.sfm_cache is not None and ctx.scene_cache is None:
+        ctx.scene_cache = req.sfm_cache
 
     def stage(name: str):
         return _Stage(name, ctx, report)

@@ -150,14 +150,19 @@ def request_config(method: str, preset: str, options: dict | None, seed: int) ->
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+# Fields added with a default that is *not* the old behaviour: a run made before the field existed ran with
+# this value.
+_BEFORE_FIELD: dict[str, dict[str, Any]] = {"gaussians": {"init_points": "random"}}
+
+
 def _same_config(have: dict, want: dict, method: str) -> bool:
-    """A field added to the config since the run was made counts as the same when its value now is the
-    field's default (new fields default to the old behaviour)."""
+    """A field added to the config since the run was made counts as the same when its value now is what
+    runs did before it existed (the field's default, unless _BEFORE_FIELD says otherwise)."""
     import dataclasses
 
     _, config_class = _config_api(method)
-    defaults = json.loads(json.dumps(dataclasses.asdict(config_class())))
-    return all(have[k] == v if k in have else v == defaults.get(k) for k, v in want.items())
+    before = {**json.loads(json.dumps(dataclasses.asdict(config_class()))), **_BEFORE_FIELD.get(method, {})}
+    return all(have[k] == v if k in have else v == before.get(k) for k, v in want.items())
 
 
 def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, seed: int) -> dict | None:

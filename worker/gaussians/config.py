@@ -30,6 +30,10 @@ class GaussiansConfig:
     # after training, drop the top SH bands while the held-out subset loses < sh_prune_db (0 = keep them all):
     # view-dependent colour is kept only where the scene shows it
     sh_prune_db: float = 0.0
+    # a scene without points (known poses): "triangulate" them from the poses (worker/sfm/triangulate.py) and
+    # start there; "random": init_random points inside the cameras' frustums (also the fallback when
+    # triangulation finds too few)
+    init_points: str = "triangulate"
     init_random: int = 30_000  # random points inside the cameras' frustums when the scene has none
     init_extent: float = 0.7  # random init inside ± init_extent × scene radius
     init_color: str = "gray"  # gray (0.5 ± noise: fog that starts neutral) | random
@@ -122,6 +126,9 @@ OPTIONS: list[dict[str, Any]] = [
     {"name": "background", "type": "choice", "default": "auto", "choices": ["auto", "white", "black"],
      "min": None, "max": None, "help": "Background behind the gaussians (auto: the dataset's, e.g. white for "
                                        "NeRF-synthetic)."},
+    {"name": "init_points", "type": "choice", "default": "triangulate", "choices": ["triangulate", "random"],
+     "min": None, "max": None, "help": "Known poses without points: triangulate points from the poses and start "
+                                       "there (triangulate), or start from random points in the views (random)."},
     {"name": "downscale", "type": "float", "default": 1.0, "min": 1.0, "max": 16.0, "choices": None,
      "help": "Train and evaluate at the input resolution divided by this."},
     {"name": "resolution", "type": "int", "default": 0, "min": 0, "max": 8192, "choices": None,
@@ -167,6 +174,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
         raise ValueError("sh_degree must be 0..3")
     if cfg.growth not in ("schedule", "while_improving"):
         raise ValueError("growth must be schedule or while_improving")
+    if cfg.init_points not in ("triangulate", "random"):
+        raise ValueError("init_points must be triangulate or random")
     return cfg
 
 

@@ -86,10 +86,14 @@ def random_points_in_frustums(scene: Scene, n: int, rng: np.random.Generator, ex
     return pts.astype(np.float32)
 
 
-def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
-    if len(scene.points) >= 100:
-        pts = np.asarray(scene.points, np.float32)
-        cols = np.asarray(scene.colors, np.float32) / 255.0 if len(scene.colors) == len(pts) else \
+def init_params(scene: Scene, cfg: GaussiansConfig, rng: np.random.Generator,
+                points: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, torch.Tensor]:
+    """Gaussians at `points` (xyz, uint8 colours), else at the scene's points, else random in the frustums."""
+    if points is None and len(scene.points) >= 100:
+        points = (scene.points, scene.colors)
+    if points is not None:
+        pts = np.asarray(points[0], np.float32)
+        cols = np.asarray(points[1], np.float32) / 255.0 if len(points[1]) == len(pts) else \
             np.full((len(pts), 3), 0.5, np.float32)
     else:
         pts = random_points_in_frustums(scene, cfg.init_random, rng, cfg.init_extent)
@@ -298,6 +302,7 @@ class Trainer:
         self.base = base_factor(scene.train[0], cfg)
         self.budget, self.sizing = _budget(scene, cfg, self.base)
         self.sizing["budget"] = self.budget
+        self.init_points, self.init = self._init_points()
         # why the count stopped growing: schedule | psnr (a round of growth gained < grow_min_db) | budget
         self.growth: dict[str, Any] = {"rule": cfg.growth, "stopped": None}
         self.views = Views(scene.train, scene.background, self.base)
@@ -309,6 +314,25 @@ class Trainer:
         self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
         self.sh_cap: int | None = None  # SH degree kept after pruning
         self.sh_pruning: dict[str, Any] | None = None
+
+    def _init_points(self) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict[str, Any]]:
+        """Where the gaussians start (reported as metrics["init"]). Known poses without points: triangulated
+        from the training views' poses (cached under out_dir/points and in the scene's shared cache), so the
+        model starts on the surfaces instead of in random fog. The budget is still sized from pixels: the
+        triangulated count depends on the matcher's settings, not on how much the scene holds."""
+        if len(self.scene.points) >= 100:
+            return None, {"from": "sfm_points", "points": len(self.scene.points)}
+        if self.cfg.init_points == "triangulate":
+            from worker.sfm.triangulate import TriangulateConfig, triangulate_known
+
+            pts, cols, rep = triangulate_known(self.scene, self.out_dir / "points", TriangulateConfig(), self.ctx,
+                                               cache=self.ctx.scene_cache)
+            info = {k: rep.get(k) for k in ("points", "views", "pairs", "seconds", "mean_reproj_error",
+                                            "mean_track_length", "reused", "reason") if rep.get(k) is not None}
+            if rep.get("used"):
+                return (pts, cols), {"from": "triangulated", **info}
+            return None, {"from": "random", "points": self.cfg.init_random, "triangulation": info}
+        return None, {"from": "random", "points": self.cfg.init_random}
 
     # -- schedules
     def frac(self) -> float:
@@ -345,7 +369,7 @@ class Trainer:
     def fresh(self) -> None:
         cfg = self.cfg
         rng = np.random.default_rng(cfg.seed)
-        self.params = init_params(self.scene, cfg, rng)
+        self.params = init_params(self.scene, cfg, rng, self.init_points)
         self.params = {k: v.detach().to(self.dev).requires_grad_(True) for k, v in self.params.items()}
         self.opt = Adam(self.params, self._lrs(0.0), native=self.backend == "cpu")
         self.step = 0
@@ -743,6 +767,7 @@ class Trainer:
             # how much of the machine the run actually got when other processes share it
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
+            "init": self.init,
             "growth": self.growth, "sh_pruning": self.sh_pruning,
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,

@@ -20,5 +20,9 @@ describe("why training stopped and how big the model grew", () => {
     expect(pruned).toContain("refined until 262 s");
     expect(pruned).toContain("SH degree 3 → 1");
     expect(stopReason({ stopped_because: "refined" })).toContain("refinement");
+    const tri = growthNote({ sizing, growth: { stopped: "schedule" }, init: { from: "triangulated", points: 8466 } });
+    expect(tri).toMatch(/^started from 8,466 points triangulated from the known poses; grew on schedule/);
+    expect(growthNote({ sizing, growth: { stopped: "schedule" }, init: { from: "sfm_points", points: 9 } }))
+      .toMatch(/^grew on schedule/);
   });
 });

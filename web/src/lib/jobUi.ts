@@ -58,8 +58,12 @@ export function growthNote(m: Record<string, unknown>): string | null {
   const bands = sh && sh.to !== undefined && sh.to < (sh.from ?? 0)
     ? `; SH degree ${sh.from} → ${sh.to} (the dropped bands cost ${sh.cost_db?.toFixed(2)} dB held-out)`
     : "";
+  const init = m.init as { from?: string; points?: number } | undefined;
+  const start = init?.from === "triangulated"
+    ? `started from ${init.points?.toLocaleString("en-US")} points triangulated from the known poses; `
+    : init?.from === "random" ? `started from ${init.points?.toLocaleString("en-US")} random points; ` : "";
   let note = `grew on schedule; ${cap}`;
   if (g.stopped === "psnr") note = `growth stopped at ${g.n?.toLocaleString("en-US")}: a round gained only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
   else if (g.stopped === "budget") note = `grew to the ${cap}`;
-  return note + refine + bands;
+  return start + note + refine + bands;
 }
