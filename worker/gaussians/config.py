@@ -68,6 +68,10 @@ class GaussiansConfig:
     # evaluation, early stop, checkpoints
     eval_points: int = 12  # held-out PSNR samples over the budget (the PSNR-vs-time curve)
     eval_views: int = 8  # size of the held-out subset used during training
+    # where that subset comes from: "test" (test views: fine for a curve that only reports) or "train"
+    # (~10 % of the training views, at most eval_views, held out of training: the views the auto rules
+    # read are then never the ones the final PSNR is measured on)
+    eval_from: str = "test"
     early_stop: bool = False
     plateau_db: float = 0.05
     plateau_patience: int = 3
@@ -107,7 +111,7 @@ PRESETS: dict[str, GaussiansConfig] = {
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_patience=2,
-        refine_frac=0.33, sh_prune_db=0.2,
+        refine_frac=0.33, sh_prune_db=0.2, eval_from="train",
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),
@@ -174,6 +178,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
         raise ValueError("sh_degree must be 0..3")
     if cfg.growth not in ("schedule", "while_improving"):
         raise ValueError("growth must be schedule or while_improving")
+    if cfg.eval_from not in ("test", "train"):
+        raise ValueError("eval_from must be test or train")
     if cfg.init_points not in ("triangulate", "random"):
         raise ValueError("init_points must be triangulate or random")
     return cfg
