@@ -483,3 +483,27 @@ def test_auto_reads_validation_views_held_out_of_training_not_the_test_views(tmp
     fixed = Trainer(scene, tmp_path / "b", make_config("balanced", {"init_points": "random"}),
                     StageContext(out_dir=tmp_path))
     assert fixed.val_views == [] and {c.name for c in fixed.eval_cams} <= {c.name for c in scene.test}
+
+
+def test_textureless_views_fall_back_to_random_points(tmp_path, datasets):
+    """Flat grey views give SIFT nothing to triangulate: training still starts, from random points, and
+    says why."""
+    import dataclasses
+
+    from PIL import Image
+
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=8, n_test=1)
+    cams = []
+    for i, c in enumerate(scene.cameras):
+        p = tmp_path / f"grey_{i}.png"
+        Image.new("RGB", (c.width, c.height), (128, 128, 128)).save(p)
+        cams.append(dataclasses.replace(c, image_path=str(p)))
+    scene = dataclasses.replace(scene, cameras=cams, background=None)
+    tr = Trainer(scene, tmp_path / "run", make_config("balanced", {"init_random": 700}),
+                 StageContext(out_dir=tmp_path, threads=1))
+    assert tr.init["from"] == "random" and tr.init["points"] == 700
+    assert "points triangulated" in tr.init["triangulation"]["reason"]
+    tr.fresh()
+    assert tr.n == 700

@@ -341,8 +341,16 @@ class Trainer:
         if self.cfg.init_points == "triangulate":
             from worker.sfm.triangulate import TriangulateConfig, triangulate_known
 
-            pts, cols, rep = triangulate_known(self.scene, self.out_dir / "points", TriangulateConfig(), self.ctx,
-                                               cache=self.ctx.scene_cache)
+            try:
+                pts, cols, rep = triangulate_known(self.scene, self.out_dir / "points", TriangulateConfig(),
+                                                   self.ctx, cache=self.ctx.scene_cache)
+            except (Canceled, MemoryError):
+                raise
+            except Exception as e:  # noqa: BLE001  (a better start is a bonus: random points still train)
+                self.ctx.emit("log", {"message": f"triangulating points from the poses failed ({e!r}); "
+                                                 "starting from random points"})
+                rep = {"used": False, "reason": f"failed: {type(e).__name__}: {e}"[:300]}
+                pts = cols = None
             info = {k: rep.get(k) for k in ("points", "views", "pairs", "seconds", "mean_reproj_error",
                                             "mean_track_length", "reused", "reason") if rep.get(k) is not None}
             if rep.get("used"):
