@@ -459,7 +459,8 @@ def test_known_poses_start_from_triangulated_points(tmp_path, datasets):
     tr.fresh()
     assert tr.n == tr.init["points"]
     means = tr.params["means"].detach().numpy()
-    assert np.abs(means).max() < scene.radius  # on the object, not spread through the frustums
+    assert np.allclose(means, tr.init_points[0])  # the gaussians sit on the triangulated points
+    assert np.abs(means).max() < scene.radius
     rnd = Trainer(scene, tmp_path / "rnd", make_config("balanced", {"init_points": "random", "init_random": 800}),
                   StageContext(out_dir=tmp_path, threads=2))
     assert rnd.init == {"from": "random", "points": 800}

@@ -123,6 +123,12 @@ def _quiet_logs() -> None:
         pass
 
 
+def remove_database(db: Path) -> None:
+    """A COLMAP database and its SQLite journal files."""
+    for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
+        p.unlink(missing_ok=True)
+
+
 def _threads(config: SfmConfig, ctx: StageContext) -> int:
     if config.threads > 0:
         return config.threads
@@ -372,8 +378,7 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
     roots = {im.path.parent for im in ingested.images}
     image_root = roots.pop() if len(roots) == 1 else Path(_common_parent([im.path for im in ingested.images]))
     db = out_dir / "database.db"
-    for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
-        p.unlink(missing_ok=True)
+    remove_database(db)
     names = {str(im.path.relative_to(image_root)): im.name for im in ingested.images}
 
     cpu: dict[str, float] = {}

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from worker.context import StageContext, free_cores, write_json
+from worker.context import StageContext, write_json
 from worker.scene import Camera, Scene
 
 
@@ -96,7 +96,7 @@ def triangulate_known(scene: Scene, work_dir: Path, config: TriangulateConfig, c
     report["key"] = key
     cached = (cache / f"points-{key}.npz") if cache else None
     work_dir = Path(work_dir)
-    mine = work_dir / "points.npz"
+    mine = work_dir / f"points-{key}.npz"  # keyed here too: a work dir kept from other views is not reused
     for f in (mine, cached):
         if f is not None and f.exists():
             z = np.load(f)
@@ -124,14 +124,13 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
     import pycolmap
     from PIL import Image as PILImage
 
-    from worker.sfm import _Canceller, _quiet_logs
+    from worker.sfm import _Canceller, _quiet_logs, _threads, remove_database
 
     _quiet_logs()
-    threads = config.threads or max(1, ctx.threads if ctx.threads and ctx.threads > 1 else free_cores())
+    threads = _threads(config, ctx)  # reads config.threads, as SfmConfig's
     work_dir.mkdir(parents=True, exist_ok=True)
     db = work_dir / "database.db"
-    for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
-        p.unlink(missing_ok=True)
+    remove_database(db)
     paths = [Path(c.image_path).resolve() for c in cams]
     root = Path(os.path.commonpath([str(p.parent) for p in paths]))
     names = [str(p.relative_to(root)) for p in paths]
@@ -216,8 +215,7 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
         err = float(rec.compute_mean_reprojection_error())
     else:
         pts, cols, track, err = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0), None
-    for p in (db, Path(str(db) + "-wal"), Path(str(db) + "-shm")):
-        p.unlink(missing_ok=True)
+    remove_database(db)
     shutil.rmtree(work_dir / "sparse", ignore_errors=True)
     return pts, cols, {"pairs": len(pairs), "verified_pairs": verified, "timings": timings,
                        "mean_reproj_error": err, "mean_track_length": float(track.mean()) if len(track) else 0.0}
