@@ -136,6 +136,19 @@ def test_options_and_presets_surface():
         make_config("nope", {})
 
 
+def test_photos_train_at_most_1600_px_unless_asked():
+    from worker.gaussians.trainer import base_factor
+    from worker.scene import Camera
+
+    eye = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+    photo = Camera("a.jpg", "a.jpg", 2832, 2128, 2400.0, 2400.0, 1416.0, 1064.0, eye)  # a 6 MP upload
+    assert base_factor(photo, make_config("balanced")) * photo.width == pytest.approx(1600)
+    assert base_factor(photo, make_config("balanced", {"downscale": 4})) == pytest.approx(0.25)  # 708 px: under
+    assert base_factor(photo, make_config("balanced", {"resolution": 2000})) * photo.width == pytest.approx(2000)
+    small = Camera("b.png", "b.png", 800, 800, 1000.0, 1000.0, 400.0, 400.0, eye)
+    assert base_factor(small, make_config("balanced")) == 1.0
+
+
 # ------------------------------------------------------------------------------------------ training
 
 FAST = {"max_seconds": 1e6, "eval_points": 3, "eval_views": 2, "max_gaussians": 3000, "init_random": 1500,
@@ -335,22 +348,16 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     tr._gate_growth(f)
     assert tr.growth["stopped"] is None and tr.budget > tr.n
     assert not tr._plateau(f)  # still growing: no early stop yet
-    # ...one that gained < grow_min_db is a miss (a single evaluation is noisy), and a round that pays again
-    # clears it...
-    assert cfg.grow_patience == 2
+    # ...a round that dips (one evaluation of a few views is noisy) does not freeze it while the window of
+    # two rounds gained...
+    assert cfg.grow_window == 2 and cfg.grow_patience == 1
     tr.curve.append({"t": t_full + 40, "psnr": 25.8, "n_gaussians": 490})
     tr._gate_growth(f)
-    assert tr.growth["stopped"] is None and tr.growth["misses"] == 1
-    tr.curve.append({"t": t_full + 50, "psnr": 26.0, "n_gaussians": 495})
-    tr._gate_growth(f)
     assert tr.growth["stopped"] is None and tr.growth["misses"] == 0
-    # ...and two in a row freeze the count where it is
-    tr.curve.append({"t": t_full + 55, "psnr": 26.0 + cfg.grow_min_db / 3, "n_gaussians": 497})
-    tr._gate_growth(f)
-    assert tr.growth["stopped"] is None
+    # ...and two rounds that together gained < 2 × grow_min_db freeze the count where it is
     tr.curve.append({"t": t_full + 60, "psnr": 26.0 + cfg.grow_min_db / 2, "n_gaussians": 500})
     tr._gate_growth(f + 30 / cfg.max_seconds)
-    assert tr.growth["stopped"] == "psnr" and tr.budget == tr.n and tr.growth["gain_db"] < cfg.grow_min_db
+    assert tr.growth["stopped"] == "psnr" and tr.budget == tr.n and tr.growth["gain_db"] < 2 * cfg.grow_min_db
     # what is left is refinement, over refine_frac of the time growth took, the schedules compressed into it
     t0, f0, t1 = tr.refine
     assert t1 == pytest.approx(t0 * (1 + cfg.refine_frac)) and tr.growth["refine_until"] == pytest.approx(t1)
@@ -365,9 +372,17 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     tr2.curve = [{"t": t_full, "psnr": 25.0, "n_gaussians": tr2.n}, {"t": t_full + 30, "psnr": 26.0, "n_gaussians": tr2.n}]
     tr2._gate_growth(f)
     assert tr2.growth["stopped"] == "budget" and tr2.refine is None
-    # the plateau check is live from then on (three more evaluations with no gain stop the run)
-    tr.curve += [{"t": t_full + 60 + 30 * i, "psnr": 26.05, "n_gaussians": 500} for i in range(1, 4)]
-    assert tr._plateau(f + 120 / cfg.max_seconds)
+    # inside the refinement window a flat stretch does not stop the run: the window is where the learning
+    # rate anneals, and it has its own end
+    flat = [{"t": t_full + 60 + 30 * i, "psnr": 26.05, "n_gaussians": 500} for i in range(1, 4)]
+    tr.curve += flat
+    assert not tr._plateau(tr.frac())
+    # a count stopped by the ceiling trains on after growth's schedule ends, to a plateau: three evaluations
+    # with no gain stop it
+    late = cfg.densify_until_frac + 0.01
+    tr2.curve += [{**x, "psnr": 26.0 + cfg.plateau_db / 2, "n_gaussians": tr2.n} for x in flat]
+    assert not tr2._plateau(late - 0.02)  # still inside growth's schedule
+    assert tr2._plateau(late)
 
 
 def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, datasets, ext):

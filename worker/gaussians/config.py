@@ -23,7 +23,8 @@ class GaussiansConfig:
     # evaluation at full resolution and freezes the count where a round of growth gained < grow_min_db
     growth: str = "schedule"
     grow_min_db: float = 0.1
-    grow_patience: int = 1  # consecutive rounds under grow_min_db that freeze the count (one eval is noisy)
+    grow_window: int = 1  # evaluations the gain is measured over (grow_min_db per round); 2 reads through noise
+    grow_patience: int = 1  # consecutive windows under the bar that freeze the count
     # once growth stops paying (growth.stopped psnr), refine for this fraction of the time growth took, the
     # rest of the schedules (learning-rate decay, SSIM, SH bands) compressed into it; 0 = the budget's schedule
     refine_frac: float = 0.0
@@ -42,9 +43,12 @@ class GaussiansConfig:
     sh_degree: int = 3
     sh_up_fracs: tuple[float, ...] = (0.15, 0.3, 0.45)  # budget fraction at which each SH band is switched on
     background: str = "auto"  # auto (the scene's) | white | black
-    # resolution: downscale divides the input resolution (2 = half); resolution (>0) caps the longest side
+    # resolution: downscale divides the input resolution (2 = half); resolution (>0) caps the longest side;
+    # without it, max_side does (3DGS's rule: photos wider than 1600 px train at 1600; a 12 MP upload would
+    # otherwise cost ~8x the pixels per step and gain little: its detail is past what the budget can fit)
     downscale: float = 1.0
     resolution: int = 0
+    max_side: int = 1600
     res_schedule: tuple[tuple[float, float], ...] = ((0.0, 0.25), (0.08, 0.5), (0.25, 1.0))
     # optimisation
     ssim_weight: float = 0.2
@@ -104,13 +108,13 @@ PRESETS: dict[str, GaussiansConfig] = {
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
     # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
-    # improves (two rounds in a row under 0.1 dB freeze it), refines for a third of the time growth took once
+    # improves (two rounds together under 0.2 dB freeze it), refines for a third of the time growth took once
     # growth stops paying (a count that hit the ceiling trains on to a plateau) and keeps only the SH bands
     # worth 0.2 dB held-out (auto's target is 0.3 dB off the best fixed preset; compaction may spend up to 0.2
     # of it); max_seconds is a cap, under half of quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
-        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_patience=2,
+        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         refine_frac=0.33, sh_prune_db=0.2, eval_from="train",
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
@@ -136,7 +140,8 @@ OPTIONS: list[dict[str, Any]] = [
     {"name": "downscale", "type": "float", "default": 1.0, "min": 1.0, "max": 16.0, "choices": None,
      "help": "Train and evaluate at the input resolution divided by this."},
     {"name": "resolution", "type": "int", "default": 0, "min": 0, "max": 8192, "choices": None,
-     "help": "Longest image side in pixels for training and evaluation (0 = input resolution)."},
+     "help": "Longest image side in pixels for training and evaluation (0 = the input resolution, capped at "
+             "1600 px)."},
     {"name": "checkpoint_seconds", "type": "float", "default": None, "min": 1, "max": 3600, "choices": None,
      "help": "Seconds between checkpoints (a job resumes from the last one after a crash)."},
     {"name": "export_mesh", "type": "bool", "default": True, "min": None, "max": None, "choices": None,

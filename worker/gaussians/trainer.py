@@ -222,9 +222,12 @@ class Views:
 
 
 def base_factor(cam: Camera, cfg: GaussiansConfig) -> float:
+    """Scale of the training (and evaluation) resolution against the input: downscale, then a cap on the longest
+    side (resolution if set, else max_side)."""
     f = 1.0 / max(1.0, cfg.downscale)
-    if cfg.resolution and max(cam.width, cam.height) * f > cfg.resolution:
-        f = cfg.resolution / max(cam.width, cam.height)
+    cap = cfg.resolution or cfg.max_side
+    if cap and max(cam.width, cam.height) * f > cap:
+        f = cap / max(cam.width, cam.height)
     return f
 
 
@@ -629,33 +632,38 @@ class Trainer:
         return self.finish()
 
     def _gate_growth(self, f: float) -> None:
-        """Freezes the gaussian count where the last round of growth did not pay: between two held-out
-        evaluations, both at full resolution (a resolution switch moves PSNR for other reasons), the count
-        grew and PSNR gained less than grow_min_db."""
+        """Freezes the gaussian count where growth stopped paying: over the last grow_window held-out
+        evaluations, all at full resolution (a resolution switch moves PSNR for other reasons), the count grew
+        and PSNR gained less than grow_min_db per round. A window of two rounds reads through the noise of one
+        evaluation (a few held-out views: one round dips, the next recovers) without waiting for two misses in
+        a row, which on a noisy scene is a long wait."""
         c = self.cfg
+        w = max(1, c.grow_window)
         if self.growth["stopped"] or len(self.curve) < 2:
             return
-        prev, cur = self.curve[-2], self.curve[-1]
+        cur = self.curve[-1]
         if self.n >= 0.98 * self.budget:
             self.growth.update(stopped="budget", n=self.n, t=cur["t"])
             return
         if f >= c.densify_until_frac:
             self.growth.update(stopped="schedule", n=self.n, t=cur["t"])
             return
+        if len(self.curve) < w + 1:
+            return
+        prev = self.curve[-1 - w]
         full_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
         gain = cur["psnr"] - prev["psnr"]
         if not (full_res and cur["n_gaussians"] > prev["n_gaussians"]):
             return
-        if gain >= c.grow_min_db:
+        if gain >= c.grow_min_db * w:
             self.growth["misses"] = 0
             return
-        # a round that did not pay; the count freezes after grow_patience of them in a row (a single held-out
-        # evaluation dips for reasons of its own: the newest gaussians have not settled yet)
+        # a window that did not pay; the count freezes after grow_patience of them in a row
         self.growth["misses"] = self.growth.get("misses", 0) + 1
         if self.growth["misses"] >= c.grow_patience:
             self.budget = self.n
             self.growth.update(stopped="psnr", n=self.n, t=cur["t"], gain_db=round(gain, 4),
-                               grew_from=prev["n_gaussians"])
+                               grew_from=prev["n_gaussians"], window=w)
             self._start_refine(f, cur["t"])
 
     def _start_refine(self, f: float, t: float) -> None:
@@ -701,7 +709,9 @@ class Trainer:
     def _plateau(self, f: float) -> bool:
         c = self.cfg
         growing = f < c.densify_until_frac and self.growth["stopped"] != "psnr"
-        if growing or len(self.curve) < c.plateau_patience + 1:
+        # a refinement window is where the learning rate anneals and the last dB comes (fox: +0.8 dB in
+        # balanced's second half); it has its own end, so a flat stretch inside it is no reason to stop
+        if growing or self.refine is not None or len(self.curve) < c.plateau_patience + 1:
             return False
         recent = [x["psnr"] for x in self.curve[-(c.plateau_patience + 1):]]
         return max(recent[1:]) - recent[0] < c.plateau_db
