@@ -483,13 +483,14 @@ def test_known_poses_start_from_triangulated_points(tmp_path, datasets):
 
 
 def test_auto_reads_validation_views_held_out_of_training_not_the_test_views(tmp_path, datasets):
-    from worker.gaussians.trainer import Trainer, hold_out_validation
+    from worker.gaussians.trainer import Trainer
+    from worker.scene import hold_out_validation
 
     scene = _tiny_lego(datasets, n_train=40, n_test=3)
     cfg = make_config("auto", {"init_points": "random", "init_random": 500})
-    held, names = hold_out_validation(scene, cfg)
+    held, names = hold_out_validation(scene, cfg.eval_views)
     assert len(names) == 4  # 10 % of 40
-    assert {c.name for c in held.cameras if c.split == "val"} == set(names)
+    assert {c.name for c in held.val} == set(names)
     assert not set(names) & {c.name for c in held.train} and len(held.train) == 36
     assert [c.name for c in held.test] == [c.name for c in scene.test]
     assert all(c.split != "val" for c in scene.cameras)  # the caller's scene is not touched

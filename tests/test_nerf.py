@@ -182,3 +182,34 @@ def test_exact_resume(tmp_path):
     for k in fa["field"]:
         assert torch.equal(fa["field"][k], fb["field"][k]), k
     assert torch.equal(fa["grid"]["density"], fb["grid"]["density"])
+
+
+def test_auto_stops_on_validation_views_held_out_of_training(tmp_path, datasets, monkeypatch):
+    """auto's early stop reads views held out of training, never the test views the final PSNR is on."""
+    import worker.nerf as nerf
+    from worker.nerf import trainer as tr
+    from worker.scene import hold_out_validation
+
+    scene = _tiny_scene(datasets, n_train=12, n_test=2, scale=0.125)
+    assert nerf.PRESETS["auto"].eval_from == "train" and nerf.PRESETS["balanced"].eval_from == "test"
+    _, names = hold_out_validation(scene, nerf.PRESETS["auto"].eval_views)
+    assert len(names) == 3 and not set(names) & {c.name for c in scene.test}
+    trained_on, evaluated_on = [], []
+    data_cls, heldout = tr._Data, tr._heldout_psnr
+
+    def data(cams, *a, **k):
+        trained_on.extend(c.name for c in cams)
+        return data_cls(cams, *a, **k)
+
+    def held(model, cams, bg):
+        evaluated_on.append({c.name for c in cams})
+        return heldout(model, cams, bg)
+
+    monkeypatch.setattr(tr, "_Data", data)
+    monkeypatch.setattr(tr, "_heldout_psnr", held)
+    opts = {**TINY, "max_steps": 60, "eval_every_seconds": 1, "export_onnx": False, "export_mesh": False}
+    m = nerf.train(scene, tmp_path, "auto", opts, StageContext(out_dir=tmp_path, threads=2, resume=False))
+    assert m["val_views"] == names
+    assert sorted(trained_on) == sorted(c.name for c in scene.train if c.name not in names)
+    assert evaluated_on and all(s == set(names) for s in evaluated_on)
+    assert {v["name"] for v in m["views"]} == {c.name for c in scene.test}

@@ -11,6 +11,7 @@ This is the hand-off between SfM/ingest and training. Conventions:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -65,6 +66,11 @@ class Scene:
     @property
     def test(self) -> list[Camera]:
         return [c for c in self.cameras if c.split == "test"]
+
+    @property
+    def val(self) -> list[Camera]:
+        """Views held out of training for a method's own rules (hold_out_validation), never test views."""
+        return [c for c in self.cameras if c.split == "val"]
 
     def save(self, directory: Path) -> None:
         """cameras.json + points.npz, readable by `Scene.load`."""
@@ -235,3 +241,17 @@ def normalise(scene: Scene) -> Scene:
     # Bounded objects live within ~1 of the focus when cameras are at ~3.
     scene.radius = 1.5 if scene.bounded else 3.0
     return scene
+
+
+def hold_out_validation(scene: Scene, max_views: int) -> tuple[Scene, list[str]]:
+    """A copy of the scene in which ~10 % of the training views (3 to max_views, evenly spread by name) have
+    split "val": not trained on, read by a method's held-out rules (growth, plateau, early stop), never part
+    of the test views the final PSNR is measured on. Under 6 training views: the scene as it is."""
+    train = sorted(scene.train, key=lambda c: c.name)
+    if len(train) < 6:
+        return scene, []
+    n = int(min(max_views, max(3, round(0.1 * len(train)))))
+    names = {train[int((i + 0.5) * len(train) / n)].name for i in range(n)}
+    cams = [dataclasses.replace(c, split="val") if c.split == "train" and c.name in names else c
+            for c in scene.cameras]
+    return dataclasses.replace(scene, cameras=cams), sorted(names)

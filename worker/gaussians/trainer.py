@@ -3,7 +3,6 @@ held-out PSNR curve, early stop, checkpoints with exact resume, final evaluation
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import random
@@ -24,7 +23,7 @@ from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
 from worker.gaussians.backends import CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
-from worker.scene import Camera, Scene, load_image
+from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
 CKPT = "ckpt.pt"
@@ -263,20 +262,6 @@ def _budget(scene: Scene, cfg: GaussiansConfig, base: float = 1.0) -> tuple[int,
     return int(cfg.max_budget), {"from": "max_budget"}
 
 
-def hold_out_validation(scene: Scene, cfg: GaussiansConfig) -> tuple[Scene, list[str]]:
-    """With eval_from="train": a copy of the scene in which ~10 % of the training views (3 to eval_views,
-    evenly spread by name) have split "val": not trained on, read by the held-out rules, never part of the
-    test views the final PSNR is measured on. Otherwise the scene as it is."""
-    train = sorted(scene.train, key=lambda c: c.name)
-    if cfg.eval_from != "train" or len(train) < 6:
-        return scene, []
-    n = int(min(cfg.eval_views, max(3, round(0.1 * len(train)))))
-    names = {train[int((i + 0.5) * len(train) / n)].name for i in range(n)}
-    cams = [dataclasses.replace(c, split="val") if c.split == "train" and c.name in names else c
-            for c in scene.cameras]
-    return dataclasses.replace(scene, cameras=cams), sorted(names)
-
-
 def _extent(scene: Scene) -> float:
     cs = np.stack([c.c2w_np[:3, 3] for c in scene.train or scene.cameras])
     return float(1.1 * np.linalg.norm(cs - cs.mean(0), axis=1).max()) or 1.0
@@ -306,7 +291,9 @@ def model_arrays(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
 
 class Trainer:
     def __init__(self, scene: Scene, out_dir: Path, cfg: GaussiansConfig, ctx: StageContext):
-        scene, self.val_views = hold_out_validation(scene, cfg)
+        # eval_from="train": the held-out rules read views held out of training, not test views
+        scene, self.val_views = hold_out_validation(scene, cfg.eval_views) if cfg.eval_from == "train" \
+            else (scene, [])
         self.scene, self.out_dir, self.cfg, self.ctx = scene, Path(out_dir), cfg, ctx
         requested = cfg.device if cfg.device != "auto" else (ctx.device or "auto")
         self.backend = pick_backend(requested)
@@ -325,7 +312,7 @@ class Trainer:
         # why the count stopped growing: schedule | psnr (a round of growth gained < grow_min_db) | budget
         self.growth: dict[str, Any] = {"rule": cfg.growth, "stopped": None}
         self.views = Views(scene.train, scene.background, self.base)
-        held = [c for c in scene.cameras if c.split == "val"] or scene.test
+        held = scene.val or scene.test
         k = min(cfg.eval_views, len(held))
         self.eval_cams = [held[i * len(held) // k].scaled(self.base) if self.base != 1 else held[i * len(held) // k]
                           for i in range(k)] if k else []

@@ -54,6 +54,9 @@ class NerfConfig:
     # evaluation / checkpoints
     eval_every_seconds: float = 60.0
     eval_views: int = 4
+    # where the early-stop views come from: "test" (a subset of the test views) or "train" (~10 % of the
+    # training views, at most eval_views, held out of training: worker/scene.py hold_out_validation)
+    eval_from: str = "test"
     eval_scale: float = 0.5
     eval_max_views: int = 0  # 0: all test views in the final evaluation
     checkpoint_every_seconds: float = 60.0
@@ -78,10 +81,10 @@ PRESETS: dict[str, NerfConfig] = {
                            min_psnr=24.0),
     "quality": NerfConfig(preset="quality", max_seconds=1800.0, log2_hashmap_size=19, resolution_factor=2.0,
                           occupancy_resolution=128, samples_per_step=1 << 18, eval_every_seconds=120.0,
-                          early_stop_patience=4, mesh_resolution=384, mesh_faces=500_000, min_psnr=25.0),
+                          early_stop_patience=4, eval_from="train", mesh_resolution=384, mesh_faces=500_000, min_psnr=25.0),
     # sized from the scene (auto_config), stops at a plateau; the cap is under half of quality's
     "auto": NerfConfig(preset="auto", max_seconds=840.0, early_stop_patience=3, eval_every_seconds=60.0,
-                       min_psnr=24.0),
+                       eval_from="train", min_psnr=24.0),
 }
 
 _HELP = {
@@ -181,6 +184,8 @@ def make_config(preset: str, options: dict[str, Any] | None, scene: Scene | None
             raise ValueError(f"option {k}={v} outside [{lo}, {hi}]")
         kw[k] = v
     cfg = dataclasses.replace(cfg, **kw)
+    if cfg.eval_from not in ("test", "train"):
+        raise ValueError("eval_from must be test or train")
     if extra:
         cfg = dataclasses.replace(cfg, extra=extra)
     return cfg

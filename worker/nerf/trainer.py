@@ -20,7 +20,7 @@ from worker.evaluate import evaluate_views, psnr
 from worker.nerf import kernels
 from worker.nerf.field import NerfField
 from worker.nerf.render import OccupancyGrid, render_image, render_rays_train
-from worker.scene import Camera, Scene, load_image
+from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 CKPT = "ckpt.pt"
 
@@ -138,7 +138,7 @@ class _Data:
 
 
 def _eval_subset(scene: Scene, cfg) -> list[Camera]:
-    test = scene.test or scene.train
+    test = scene.val or scene.test or scene.train
     if not test:
         return []
     n = max(1, min(cfg.eval_views, len(test)))
@@ -173,6 +173,9 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
     if device == "cpu":
         kernels.native()  # compile/load before timing starts
     ctx.progress(0.0, "loading images")
+    # eval_from="train": early stop reads views held out of training, so the final PSNR on the test views is
+    # blind to when training stopped
+    scene, val_views = hold_out_validation(scene, cfg.eval_views) if cfg.eval_from == "train" else (scene, [])
     train_cams = scene.train
     if cfg.max_train_images and len(train_cams) > cfg.max_train_images:
         step_ = len(train_cams) / cfg.max_train_images
@@ -224,7 +227,9 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
         save_checkpoint(ck_path, model, opt, state)
         raise
     save_checkpoint(ck_path, model, opt, state)
-    return _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads, max_res)
+    metrics = _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads,
+                      max_res, val_views)
+    return metrics
 
 
 def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, last_eval) -> str:
@@ -312,7 +317,8 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
     return stopped
 
 
-def _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads, max_res):
+def _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads, max_res,
+            val_views):
     field = model.field
     train_seconds = state["train_time"]
 
@@ -336,7 +342,7 @@ def _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_
         "train_seconds": train_seconds, "steps": state["step"], "stopped_because": stopped,
         "samples_per_second": state["samples"] / max(1e-9, train_seconds), "train_samples": state["samples"],
         "peak_rss_bytes": _rss_peak(), "model_bytes": weights.stat().st_size, "n_params": field.n_params(),
-        "curve": state["curve"], "device": device, "threads": threads, "native_kernels": kernels.native() is not None,
+        "curve": state["curve"], "val_views": val_views, "device": device, "threads": threads, "native_kernels": kernels.native() is not None,
         "hash_levels": cfg.n_levels, "hash_table_log2": cfg.log2_hashmap_size, "max_resolution": max_res,
         "occupancy_resolution": cfg.occupancy_resolution, "occupied_fraction": model.grid.occupied_fraction(),
         "config": dataclasses.asdict(cfg),
