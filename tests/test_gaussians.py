@@ -385,6 +385,25 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     assert tr2._plateau(late)
 
 
+def test_auto_sizes_a_sparse_sfm_model_by_its_pixels_the_fixed_presets_by_its_points(datasets):
+    import dataclasses
+
+    from worker.gaussians.trainer import _budget
+
+    lego = _tiny_lego(datasets, n_train=4, n_test=1, factor=1.0)  # 400×400 views
+    rng = np.random.default_rng(0)
+    sparse = dataclasses.replace(lego, points=rng.normal(size=(2000, 3)).astype(np.float32))  # 12k by points
+    auto, balanced = make_config("auto"), make_config("balanced")
+    n, sizing = _budget(sparse, auto)
+    assert sizing["from"] == "pixels_per_view" and n == int(auto.budget_per_pixel * 400 * 400)  # 120k
+    assert sizing["points"] == 2000 and sizing["by_points"] == max(auto.min_budget, 6 * 2000)
+    n, sizing = _budget(sparse, balanced)  # no pixel sizing: the points decide
+    assert sizing["from"] == "sfm_points" and n == int(balanced.budget_factor * 2000)
+    dense = dataclasses.replace(lego, points=rng.normal(size=(30_000, 3)).astype(np.float32))
+    n, sizing = _budget(dense, make_config("auto", {"budget_per_pixel": 0.1}))  # 16k by pixels
+    assert sizing["from"] == "sfm_points" and n == auto.max_budget  # the larger of the two, clamped
+
+
 def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, datasets, ext):
     from worker.gaussians.trainer import Trainer
 

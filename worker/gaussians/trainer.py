@@ -247,17 +247,27 @@ def _bg_tensor(name: str, gen: torch.Generator) -> torch.Tensor:
 
 
 def _budget(scene: Scene, cfg: GaussiansConfig, base: float = 1.0) -> tuple[int, dict[str, Any]]:
-    """The gaussian count the scene gets, and what it was sized from (reported)."""
+    """The gaussian count the scene gets, and what it was sized from (reported). SfM points say how much
+    texture the scene has (budget_factor × points); pixels say how much detail one view can show
+    (budget_per_pixel × a view's pixels). A preset that sizes by pixels takes the larger of the two: a sparse
+    SfM model (beer can: 4.4k points from 71 views) is no evidence of a simple scene, and growth, not the
+    ceiling, decides how much of it is used."""
     if cfg.max_gaussians:
         return int(cfg.max_gaussians), {"from": "max_gaussians"}
     clamp = lambda x: int(min(cfg.max_budget, max(cfg.min_budget, x)))  # noqa: E731
     n = len(scene.points)
-    if n >= 100:
-        return clamp(cfg.budget_factor * n), {"from": "sfm_points", "points": n, "factor": cfg.budget_factor}
-    if cfg.budget_per_pixel > 0 and scene.train:  # known poses, no points: the detail a view can show
+    by_px = None
+    if cfg.budget_per_pixel > 0 and scene.train:  # the detail a view can show
         px = float(np.median([c.width * c.height for c in scene.train])) * base * base
-        return clamp(cfg.budget_per_pixel * px), {"from": "pixels_per_view", "pixels": int(px),
-                                                  "factor": cfg.budget_per_pixel}
+        by_px = (clamp(cfg.budget_per_pixel * px), {"from": "pixels_per_view", "pixels": int(px),
+                                                   "factor": cfg.budget_per_pixel})
+    if n >= 100:
+        by_pts = (clamp(cfg.budget_factor * n), {"from": "sfm_points", "points": n, "factor": cfg.budget_factor})
+        if by_px is None or by_pts[0] >= by_px[0]:
+            return by_pts
+        return by_px[0], {**by_px[1], "points": n, "by_points": by_pts[0]}
+    if by_px is not None:  # known poses, no points
+        return by_px
     # random init: no evidence of the scene's complexity, use the preset's ceiling
     return int(cfg.max_budget), {"from": "max_budget"}
 
