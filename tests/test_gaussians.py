@@ -513,6 +513,9 @@ def test_auto_reads_validation_views_held_out_of_training_not_the_test_views(tmp
     assert not set(names) & {c.name for c in held.train} and len(held.train) == 36
     assert [c.name for c in held.test] == [c.name for c in scene.test]
     assert all(c.split != "val" for c in scene.cameras)  # the caller's scene is not touched
+    few = _tiny_lego(datasets, n_train=9, n_test=2)  # a 9-view capture gives one view, not a third of them
+    assert len(hold_out_validation(few, cfg.eval_views)[1]) == 1
+    assert hold_out_validation(_tiny_lego(datasets, n_train=5, n_test=1), cfg.eval_views)[1] == []
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     assert {c.name for c in tr.eval_cams} == set(names) and tr.val_views == names
     assert not set(names) & {c.name for c in tr.views.cams}

@@ -190,7 +190,7 @@ def test_auto_stops_on_validation_views_held_out_of_training(tmp_path, datasets,
     from worker.nerf import trainer as tr
     from worker.scene import hold_out_validation
 
-    scene = _tiny_scene(datasets, n_train=12, n_test=2, scale=0.125)
+    scene = _tiny_scene(datasets, n_train=24, n_test=2, scale=0.125)
     assert nerf.PRESETS["auto"].eval_from == "train" and nerf.PRESETS["balanced"].eval_from == "test"
     _, names = hold_out_validation(scene, nerf.PRESETS["auto"].eval_views)
     assert len(names) == 3 and not set(names) & {c.name for c in scene.test}

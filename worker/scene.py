@@ -246,11 +246,12 @@ def normalise(scene: Scene) -> Scene:
 def hold_out_validation(scene: Scene, max_views: int) -> tuple[Scene, list[str]]:
     """A copy of the scene in which ~10 % of the training views (3 to max_views, evenly spread by name) have
     split "val": not trained on, read by a method's held-out rules (growth, plateau, early stop), never part
-    of the test views the final PSNR is measured on. Under 6 training views: the scene as it is."""
+    of the test views the final PSNR is measured on. Never more than 15 % of them (a 9-view capture gives
+    one, not a third of its views), and under 6 training views: the scene as it is."""
     train = sorted(scene.train, key=lambda c: c.name)
     if len(train) < 6:
         return scene, []
-    n = int(min(max_views, max(3, round(0.1 * len(train)))))
+    n = max(1, int(min(max_views, max(3, round(0.1 * len(train))), int(0.15 * len(train)))))
     names = {train[int((i + 0.5) * len(train) / n)].name for i in range(n)}
     cams = [dataclasses.replace(c, split="val") if c.split == "train" and c.name in names else c
             for c in scene.cameras]
