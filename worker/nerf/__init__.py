@@ -81,7 +81,8 @@ PRESETS: dict[str, NerfConfig] = {
                            min_psnr=24.0),
     "quality": NerfConfig(preset="quality", max_seconds=1800.0, log2_hashmap_size=19, resolution_factor=2.0,
                           occupancy_resolution=128, samples_per_step=1 << 18, eval_every_seconds=120.0,
-                          early_stop_patience=4, eval_from="train", mesh_resolution=384, mesh_faces=500_000, min_psnr=25.0),
+                          early_stop_patience=4, eval_from="train", mesh_resolution=384, mesh_faces=500_000,
+                          min_psnr=25.0),
     # sized from the scene (auto_config), stops at a plateau; the cap is under half of quality's
     "auto": NerfConfig(preset="auto", max_seconds=840.0, early_stop_patience=3, eval_every_seconds=60.0,
                        eval_from="train", min_psnr=24.0),

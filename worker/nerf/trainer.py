@@ -227,9 +227,8 @@ def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]
         save_checkpoint(ck_path, model, opt, state)
         raise
     save_checkpoint(ck_path, model, opt, state)
-    metrics = _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads,
-                      max_res, val_views)
-    return metrics
+    return _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_cams, device, threads,
+                   max_res, val_views)
 
 
 def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, last_eval) -> str:
