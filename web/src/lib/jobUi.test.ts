@@ -15,6 +15,11 @@ describe("why training stopped and how big the model grew", () => {
     expect(growthNote({ sizing, growth: { stopped: "budget", n: 127000 } })).toContain("grew to the ceiling 128,000");
     expect(growthNote({ sizing: { from: "sfm_points", budget: 60000 }, growth: { stopped: "schedule" } })).toContain("SfM points");
     expect(growthNote({ psnr: 30 })).toBeNull();
+    // auto's two-round window, on an SfM scene sized by its pixels
+    expect(growthNote({ sizing: { from: "pixels_per_view", budget: 120000, by_points: 26484 },
+      growth: { stopped: "psnr", n: 93657, gain_db: -0.2, window: 2 } }))
+      .toBe("growth stopped at 93,657: the last 2 rounds gained only -0.20 dB; ceiling 120,000 (from pixels per view, "
+        + "more than the SfM points' 26,484)");
     const pruned = growthNote({ sizing, growth: { stopped: "psnr", n: 93000, gain_db: 0.02, refine_until: 262.4 },
       sh_pruning: { from: 3, to: 1, cost_db: 0.06 } });
     expect(pruned).toContain("refined until 262 s");

@@ -48,11 +48,13 @@ export function stopReason(m: Record<string, unknown>): string | null {
 
 /** How the model's size was decided (gaussians: `sizing` and `growth`). */
 export function growthNote(m: Record<string, unknown>): string | null {
-  const g = m.growth as { stopped?: string; n?: number; gain_db?: number; refine_until?: number } | undefined;
-  const sz = m.sizing as { from?: string; budget?: number } | undefined;
+  const g = m.growth as { stopped?: string; n?: number; gain_db?: number; refine_until?: number; window?: number } | undefined;
+  const sz = m.sizing as { from?: string; budget?: number; by_points?: number } | undefined;
   if (!g || !sz) return null;
   const from = { sfm_points: "SfM points", pixels_per_view: "pixels per view", max_gaussians: "max_gaussians option", max_budget: "the preset's ceiling" }[sz.from ?? ""] ?? sz.from;
-  const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from})`;
+  // a scene with SfM points that auto sized by its pixels instead: say what the points alone would have given
+  const over = sz.by_points ? `, more than the SfM points' ${sz.by_points.toLocaleString("en-US")}` : "";
+  const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from}${over})`;
   const sh = m.sh_pruning as { from?: number; to?: number; cost_db?: number } | undefined;
   const refine = g.refine_until ? `; refined until ${Math.round(g.refine_until)} s` : "";
   const bands = sh && sh.to !== undefined && sh.to < (sh.from ?? 0)
@@ -63,7 +65,8 @@ export function growthNote(m: Record<string, unknown>): string | null {
     ? `started from ${init.points?.toLocaleString("en-US")} points triangulated from the known poses; `
     : init?.from === "random" ? `started from ${init.points?.toLocaleString("en-US")} random points; ` : "";
   let note = `grew on schedule; ${cap}`;
-  if (g.stopped === "psnr") note = `growth stopped at ${g.n?.toLocaleString("en-US")}: a round gained only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
+  const rounds = (g.window ?? 1) > 1 ? `the last ${g.window} rounds gained` : "a round gained";
+  if (g.stopped === "psnr") note = `growth stopped at ${g.n?.toLocaleString("en-US")}: ${rounds} only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
   else if (g.stopped === "budget") note = `grew to the ${cap}`;
   return start + note + refine + bands;
 }
