@@ -11,9 +11,8 @@ This is the hand-off between SfM/ingest and training. Conventions:
 
 from __future__ import annotations
 
-import dataclasses
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -253,6 +252,5 @@ def hold_out_validation(scene: Scene, max_views: int) -> tuple[Scene, list[str]]
         return scene, []
     n = max(1, int(min(max_views, max(3, round(0.1 * len(train))), int(0.15 * len(train)))))
     names = {train[int((i + 0.5) * len(train) / n)].name for i in range(n)}
-    cams = [dataclasses.replace(c, split="val") if c.split == "train" and c.name in names else c
-            for c in scene.cameras]
-    return dataclasses.replace(scene, cameras=cams), sorted(names)
+    cams = [replace(c, split="val") if c.split == "train" and c.name in names else c for c in scene.cameras]
+    return replace(scene, cameras=cams), sorted(names)
