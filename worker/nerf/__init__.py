@@ -198,9 +198,8 @@ def train(scene: Scene, out_dir: Path, preset: str = "balanced", options: dict[s
 
     ctx = ctx or StageContext(out_dir=Path(out_dir))
     cfg = make_config(preset, options, scene)
-    if not scene.bounded:
-        # TODO: scene contraction + background model for unbounded captures; until then a larger cube.
-        pass
+    # unbounded captures get a larger cube (scene.radius 3 in normalise), not a contraction: what lies
+    # beyond it is not modelled (docs/architecture.md, known limits)
     return tr.train(scene, Path(out_dir), cfg, ctx)
 
 
