@@ -199,7 +199,7 @@ def train(scene: Scene, out_dir: Path, preset: str = "balanced", options: dict[s
     ctx = ctx or StageContext(out_dir=Path(out_dir))
     cfg = make_config(preset, options, scene)
     # unbounded captures get a larger cube (scene.radius 3 in normalise), not a contraction: what lies
-    # beyond it is not modelled (docs/architecture.md, known limits)
+    # beyond it is not modelled (docs/architecture.md, "Model size")
     return tr.train(scene, Path(out_dir), cfg, ctx)
 
 
