@@ -56,20 +56,41 @@ def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
                                         for r in rows]}
 
 
+_SHORT = {"nerf_synthetic_lego": "lego", "ngp_fox": "fox"}
+
+
+def _budget_label(condition: str) -> str:
+    value = condition.partition("=")[2]
+    if condition.startswith("max_gaussians") and value.isdigit():
+        return f"{int(value) // 1000}k"
+    return f"2^{value}" if condition.startswith("log2_hashmap_size") else value
+
+
+def _seconds(rows: list[dict[str, Any]]) -> str:
+    """The fixed budgets' training time (one budget for all of them, or their range)."""
+    secs = sorted({round(r["train_seconds"]) for r in rows if r["preset"] != "auto" and r.get("train_seconds")})
+    return f"{secs[0]} s" if len(secs) == 1 else f"{secs[0]}-{secs[-1]} s" if secs else "?"
+
+
 def chart(rows: list[dict[str, Any]], out: Path) -> None:
     p = plt()
     fig, ax = p.subplots(figsize=(7, 4.5))
-    for key in sorted({(r["dataset"], r["method"]) for r in rows}):
+    for i, key in enumerate(sorted({(r["dataset"], r["method"]) for r in rows})):
         rs = [r for r in rows if (r["dataset"], r["method"]) == key and r.get("psnr") and r.get("model_bytes")]
-        fixed = sorted((r["model_bytes"] / 1e6, r["psnr"]) for r in rs if r["preset"] != "auto")
+        colour, name = f"C{i % 10}", f"{_SHORT.get(key[0], key[0])} {key[1]}"
+        fixed = sorted((r["model_bytes"] / 1e6, r["psnr"], r["condition"]) for r in rs if r["preset"] != "auto")
         if fixed:
-            ax.plot(*zip(*fixed, strict=True), marker="o", label=f"{key[0][:12]} {key[1]} fixed budgets")
+            ax.plot([f[0] for f in fixed], [f[1] for f in fixed], marker="o", color=colour,
+                    label=f"{name}: fixed budgets, {_seconds(rs)}")
+            for mb, psnr, cond in fixed:  # the budget beside its point: "max_gaussians=30000" -> "30k"
+                ax.annotate(_budget_label(cond), (mb, psnr), textcoords="offset points", xytext=(4, -10),
+                            fontsize=7, color=colour)
         for r in rs:
             if r["preset"] == "auto":
-                ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5,
-                           label=f"{key[0][:12]} {key[1]} auto")
+                ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5, color=colour,
+                           edgecolors="black", linewidths=0.5, label=f"{name}: auto, {r['train_seconds']:.0f} s")
     ax.set(xlabel="model MB (log scale)", ylabel="held-out PSNR (dB)", xscale="log",
-           title="size vs accuracy: fixed budgets (balanced) and auto")
+           title="size vs accuracy: fixed budgets (balanced preset) and auto")
     from matplotlib.ticker import FuncFormatter, NullFormatter
 
     ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
