@@ -62,7 +62,7 @@ _SHORT = {"nerf_synthetic_lego": "lego", "ngp_fox": "fox"}
 def _budget_label(condition: str) -> str:
     value = condition.partition("=")[2]
     if condition.startswith("max_gaussians") and value.isdigit():
-        return f"{int(value) // 1000}k"
+        return f"{int(value) / 1000:g}k"
     return f"2^{value}" if condition.startswith("log2_hashmap_size") else value
 
 
@@ -88,7 +88,7 @@ def chart(rows: list[dict[str, Any]], out: Path) -> None:
         for r in rs:
             if r["preset"] == "auto":
                 ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5, color=colour,
-                           edgecolors="black", linewidths=0.5, label=f"{name}: auto, {r['train_seconds']:.0f} s")
+                           edgecolors="black", linewidths=0.5, label=f"{name}: auto, {r.get('train_seconds') or 0:.0f} s")
     ax.set(xlabel="model MB (log scale)", ylabel="held-out PSNR (dB)", xscale="log",
            title="size vs accuracy: fixed budgets (balanced preset) and auto")
     from matplotlib.ticker import FuncFormatter, NullFormatter
