@@ -88,7 +88,7 @@ def chart(rows: list[dict[str, Any]], out: Path) -> None:
         for r in rs:
             if r["preset"] == "auto":
                 ax.scatter(r["model_bytes"] / 1e6, r["psnr"], marker="*", s=150, zorder=5, color=colour,
-                           edgecolors="black", linewidths=0.5, label=f"{name}: auto, {r.get('train_seconds') or 0:.0f} s")
+                           edgecolors="black", linewidths=0.5, label=f"{name}: auto" + (f", {r['train_seconds']:.0f} s" if r.get("train_seconds") else ""))
     ax.set(xlabel="model MB (log scale)", ylabel="held-out PSNR (dB)", xscale="log",
            title="size vs accuracy: fixed budgets (balanced preset) and auto")
     from matplotlib.ticker import FuncFormatter, NullFormatter
