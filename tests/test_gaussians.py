@@ -336,28 +336,40 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     px = scene.train[0].width * scene.train[0].height
     assert tr.sizing["from"] == "pixels_per_view" and tr.budget == max(1000, int(cfg.budget_per_pixel * px))
     tr.fresh()
-    t_full = cfg.res_schedule[-1][0] * cfg.max_seconds + 1  # past the switch to full resolution
+    assert cfg.judge_res == "train" and cfg.full_res_after_growth
+    t_full = cfg.res_schedule[-1][0] * cfg.max_seconds + 1  # past the schedule's switch to full resolution
     f = (t_full + 30) / cfg.max_seconds
     assert f < cfg.densify_until_frac
-    # a round at quarter resolution that gained nothing does not count
-    tr.curve = [{"t": 1.0, "psnr": 20.0, "n_gaussians": 300}, {"t": 2.0, "psnr": 20.0, "n_gaussians": 400}]
+    # while the count grows, training stays at the schedule's last step under full resolution
+    assert tr.res_scale(f) == 0.5
+
+    def point(t, judged, scale, n, full=None):  # one evaluation: full-resolution PSNR, and at the trained scale
+        return {"t": t, "psnr": judged if full is None else full, "judge_psnr": judged, "judge_scale": scale,
+                "n_gaussians": n}
+
+    # growth is judged at the resolution being trained: a window whose ends trained at different
+    # resolutions does not count, however little it gained
+    tr.curve = [point(1.0, 20.0, 0.25, 300), point(2.0, 20.0, 0.25, 350), point(3.0, 20.0, 0.5, 400)]
     tr._gate_growth(f)
     assert tr.growth["stopped"] is None
-    # at full resolution, a round that gained well keeps growing...
-    tr.curve += [{"t": t_full, "psnr": 25.0, "n_gaussians": 450}, {"t": t_full + 30, "psnr": 26.0, "n_gaussians": 480}]
+    # a window at half resolution that gained well keeps growing, even where the full-resolution PSNR is flat
+    tr.curve += [point(4.0, 25.0, 0.5, 450, full=20.0), point(5.0, 26.0, 0.5, 480, full=20.0)]
     tr._gate_growth(f)
-    assert tr.growth["stopped"] is None and tr.budget > tr.n
+    assert tr.growth["stopped"] is None and tr.budget > tr.n and tr.growth["misses"] == 0
     assert not tr._plateau(f)  # still growing: no early stop yet
     # ...a round that dips (one evaluation of a few views is noisy) does not freeze it while the window of
     # two rounds gained...
     assert cfg.grow_window == 2 and cfg.grow_patience == 1
-    tr.curve.append({"t": t_full + 40, "psnr": 25.8, "n_gaussians": 490})
+    tr.curve.append(point(t_full + 40, 25.8, 0.5, 490))
     tr._gate_growth(f)
     assert tr.growth["stopped"] is None and tr.growth["misses"] == 0
-    # ...and two rounds that together gained < 2 × grow_min_db freeze the count where it is
-    tr.curve.append({"t": t_full + 60, "psnr": 26.0 + cfg.grow_min_db / 2, "n_gaussians": 500})
+    # ...and two rounds that together gained < 2 × grow_min_db freeze the count where it is (compacted)
+    tr.curve.append(point(t_full + 60, 26.0 + cfg.grow_min_db / 2, 0.5, 500))
     tr._gate_growth(f + 30 / cfg.max_seconds)
     assert tr.growth["stopped"] == "psnr" and tr.budget == tr.n and tr.growth["gain_db"] < 2 * cfg.grow_min_db
+    assert tr.compaction is not None and tr.compaction["to"] == tr.n and tr.growth["n"] == tr.n
+    # refinement is where full resolution is paid for
+    assert tr.res_scale(f) == 1.0
     # what is left is refinement, over refine_frac of the time growth took, the schedules compressed into it
     t0, f0, t1 = tr.refine
     assert t1 == pytest.approx(t0 * (1 + cfg.refine_frac)) and tr.growth["refine_until"] == pytest.approx(t1)
@@ -365,6 +377,19 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     assert tr.frac() == pytest.approx((f0 + 1) / 2)
     tr.elapsed = t1
     assert tr.frac() == 1.0
+    # judge_res="full" (the fixed presets' evaluation): a window counts only at full resolution at both ends
+    trf = Trainer(scene, tmp_path, make_config("auto", {"init_random": 500, "min_budget": 1000, "judge_res": "full",
+                                                        "full_res_after_growth": False}),
+                  StageContext(out_dir=tmp_path))
+    trf.fresh()
+    assert trf.res_scale(f) == 1.0
+    trf.curve = [{"t": 1.0, "psnr": 20.0, "n_gaussians": 300}, {"t": 2.0, "psnr": 20.0, "n_gaussians": 350},
+                 {"t": 3.0, "psnr": 20.0, "n_gaussians": 400}]
+    trf._gate_growth(f)
+    assert trf.growth["stopped"] is None
+    trf.curve += [{"t": t_full + 10 * i, "psnr": 25.0, "n_gaussians": 400 + 10 * i} for i in range(3)]
+    trf._gate_growth(f)
+    assert trf.growth["stopped"] == "psnr"
     # a count stopped by the ceiling is still wanting: no refinement window, it trains on to a plateau
     tr2 = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr2.fresh()
@@ -382,6 +407,13 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     late = cfg.densify_until_frac + 0.01
     tr2.curve += [{**x, "psnr": 26.0 + cfg.plateau_db / 2, "n_gaussians": tr2.n} for x in flat]
     assert not tr2._plateau(late - 0.02)  # still inside growth's schedule
+    assert tr2._plateau(late)
+    # evaluations from before the switch to full resolution are no evidence of a plateau after it (a model
+    # trained at half resolution is flat at full resolution while its half-resolution PSNR climbs)
+    tr2.curve = [point(t_full + 30 * i, 30.0 + i, 0.5, tr2.n, full=25.0) for i in range(3)]
+    tr2.curve.append(point(t_full + 90, 25.0, 1.0, tr2.n))
+    assert not tr2._plateau(late)
+    tr2.curve += [point(t_full + 90 + 30 * i, 25.0 + cfg.plateau_db / 4 * i, 1.0, tr2.n) for i in range(1, 4)]
     assert tr2._plateau(late)
 
 
@@ -425,6 +457,59 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     assert tr.sh_pruning["cost_db"] < 0.1 and tr.params["shN"].shape[1] == 0 and tr.sh_degree(1.0) == 0
     assert tr.opt.m["shN"].shape == tr.params["shN"].shape
     tr.render_np(tr.eval_cams[0])  # renders at degree 0 from the truncated model
+    # pruned inside a refinement window (sh_prune_at), training goes on with the bands kept, and a resumed run
+    # knows they were pruned
+    tr.train_step(0.95)
+    assert tr.params["shN"].shape[1] == 0 and tr.opt.m["shN"].shape == tr.params["shN"].shape
+    st = tr.state()
+    assert st["sh_cap"] == 0 and st["sh_pruning"]["to"] == 0
+
+
+def test_compaction_drops_what_the_views_do_not_see_and_keeps_what_they_need(tmp_path, datasets, ext):
+    from worker.gaussians.backends import SH_C0
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=4, n_test=2, factor=0.25)
+    cfg = make_config("auto", {**FAST, "compact_db": 0.05, "compact_keep": (0.25, 0.5, 0.75)})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    n = tr.n
+    # half of the count made invisible (opacity ~0): they add nothing to any view; the held-out views are what
+    # the other half shows (plus a little noise), so dropping any of those costs PSNR
+    with torch.no_grad():
+        tr.params["opacities"][: n // 2] = 2.0
+        tr.params["opacities"][n // 2:] = -30.0
+    g = torch.Generator().manual_seed(0)
+    tr.eval_gt = [torch.from_numpy(tr.render_np(c)) + 0.01 * torch.randn(c.height, c.width, 3, generator=g)
+                  for c in tr.eval_cams]
+    w = tr.contributions(1.0)
+    assert w.shape == (n,) and float(w[n // 2:].abs().max()) < 1e-6 and float(w[: n // 2].max()) > 0
+    # the weights are exact: with a flat colour of 0.5 on black, every view's image sums to 0.5 × Σ weights
+    cams, _ = tr.views.level(1.0)
+    p = {k: v.detach() for k, v in tr.params.items()}
+    total = 0.0
+    for cam in cams:
+        img, _ = B.render({**p, "sh0": torch.zeros_like(p["sh0"])}, B.CamT.from_camera(cam, "cpu"), "cpu",
+                          torch.zeros(3), 0)
+        total += float(img[..., 0].sum())
+    assert float(w.sum()) == pytest.approx(SH_C0 * 2 * total, rel=1e-3)
+    # compaction drops the invisible half at no cost (the 25 % try costs more than the bar and is refused)
+    before = tr.subset_psnr(scale=1.0)
+    elapsed = tr.elapsed
+    tr.compact()
+    assert tr.compaction["from"] == n and tr.compaction["kept"] == 0.5 and tr.n == n // 2
+    assert tr.compaction["cost_db"] < cfg.compact_db and tr.budget == tr.n and tr.elapsed > elapsed
+    assert tr.subset_psnr(scale=1.0) == pytest.approx(before, abs=1e-3)
+    assert float(tr.contributions(1.0).sum()) == pytest.approx(float(w.sum()), rel=1e-4)  # nothing seen went
+    assert tr.opt.m["means"].shape == tr.params["means"].shape
+    tr.train_step(0.3)  # the optimizer follows the smaller model
+    # a bar nothing meets keeps everything
+    import dataclasses
+
+    tr.cfg = dataclasses.replace(cfg, compact_db=1e-9, compact_keep=(0.1,))
+    n2 = tr.n
+    tr.compact()
+    assert tr.compaction["kept"] == 1.0 and tr.n == n2 and tr.compaction["cost_db"] == 0.0
 
 
 def test_nan_loss_raises_training_diverged(tmp_path, datasets, ext):

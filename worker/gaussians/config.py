@@ -25,12 +25,32 @@ class GaussiansConfig:
     grow_min_db: float = 0.1
     grow_window: int = 1  # evaluations the gain is measured over (grow_min_db per round); 2 reads through noise
     grow_patience: int = 1  # consecutive windows under the bar that freeze the count
+    # where the growth rule reads held-out PSNR: "full" (the full-resolution evaluation; a window counts only
+    # where training was at full resolution at both ends) | "train" (the held-out views are also rendered at the
+    # resolution being trained, and a window counts where both ends trained at the same one): a model trained at
+    # half resolution gains little at full resolution while it grows (lego: flat at 25.2-25.3 dB from 57k to
+    # 76k), so "full" can only judge growth once the expensive steps have begun
+    judge_res: str = "full"
+    # True: the schedule's full-resolution step waits until the count stops growing. Growth is then judged and
+    # done with cheap steps, and full resolution is paid for only in refinement (fox: 203 s at half resolution
+    # and 67 s at full made 3,605 steps and 29.87 dB, where full resolution from 126 s made 2,727 and 29.27)
+    full_res_after_growth: bool = False
     # once growth stops paying (growth.stopped psnr), refine for this fraction of the time growth took, the
     # rest of the schedules (learning-rate decay, SSIM, SH bands) compressed into it; 0 = the budget's schedule
     refine_frac: float = 0.0
+    # when growth stops paying (growth.stopped psnr), drop the gaussians that contribute least to the training
+    # views (their summed blending weight) while the held-out subset loses < compact_db at the resolution being
+    # trained, before refinement, which then recovers most of that loss (LightGaussian's prune-then-tune);
+    # compact_keep are the fractions tried, smallest first (0 = no compaction)
+    compact_db: float = 0.0
+    compact_keep: tuple[float, ...] = (0.4, 0.5, 0.6, 0.7, 0.8)
+    compact_views: int = 24  # training views the contributions are summed over
     # after training, drop the top SH bands while the held-out subset loses < sh_prune_db (0 = keep them all):
     # view-dependent colour is kept only where the scene shows it
     sh_prune_db: float = 0.0
+    # where in a refinement window the bands are pruned (the schedule's fraction): the rest of the window tunes
+    # the bands kept (1.0 = after training, nothing tuned); a run without refinement prunes after training
+    sh_prune_at: float = 1.0
     # a scene without points (known poses): "triangulate" them from the poses (worker/sfm/triangulate.py) and
     # start there; "random": init_random points inside the cameras' frustums (also the fallback when
     # triangulation finds too few)
@@ -115,7 +135,8 @@ PRESETS: dict[str, GaussiansConfig] = {
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        refine_frac=0.33, sh_prune_db=0.2, eval_from="train",
+        refine_frac=0.33, sh_prune_db=0.2, sh_prune_at=0.8, eval_from="train", judge_res="train",
+        full_res_after_growth=True, compact_db=0.5,
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),
@@ -183,6 +204,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
         raise ValueError("sh_degree must be 0..3")
     if cfg.growth not in ("schedule", "while_improving"):
         raise ValueError("growth must be schedule or while_improving")
+    if cfg.judge_res not in ("full", "train"):
+        raise ValueError("judge_res must be full or train")
     if cfg.eval_from not in ("test", "train"):
         raise ValueError("eval_from must be test or train")
     if cfg.init_points not in ("triangulate", "random"):

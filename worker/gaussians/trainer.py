@@ -327,9 +327,11 @@ class Trainer:
         self.eval_cams = [held[i * len(held) // k].scaled(self.base) if self.base != 1 else held[i * len(held) // k]
                           for i in range(k)] if k else []
         self.eval_gt: list[torch.Tensor] | None = None
+        self.eval_gt_scaled: dict[float, list[torch.Tensor]] = {}
         self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
         self.sh_cap: int | None = None  # SH degree kept after pruning
         self.sh_pruning: dict[str, Any] | None = None
+        self.compaction: dict[str, Any] | None = None
 
     def _init_points(self) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict[str, Any]]:
         """Where the gaussians start (reported as metrics["init"]). Known poses without points: triangulated
@@ -375,6 +377,13 @@ class Trainer:
         for start, scale in self.cfg.res_schedule:
             if f >= start:
                 s = scale
+        if self.cfg.full_res_after_growth:  # full resolution waits for the count to stop growing
+            below = [scale for _, scale in self.cfg.res_schedule if scale < 1.0]
+            grown = self.growth["stopped"] or f >= self.cfg.densify_until_frac
+            s = 1.0 if grown or not below else min(s, max(below))
+        return self._floor_scale(s)
+
+    def _floor_scale(self, s: float) -> float:
         # never render below ~64 px on the long side
         long_side = max(self.scene.train[0].width, self.scene.train[0].height) * self.base
         return max(s, min(1.0, 64.0 / long_side))
@@ -424,7 +433,9 @@ class Trainer:
                 "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "cpu_seconds": self.cpu_seconds,
                 "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
-                "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "version": 1}
+                "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "compaction": self.compaction,
+                "sh_pruning": self.sh_pruning,
+                "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -443,6 +454,8 @@ class Trainer:
         self.growth = dict(st.get("growth", self.growth))
         self.refine = tuple(st["refine"]) if st.get("refine") else None
         self.sh_cap = st.get("sh_cap")
+        self.compaction = st.get("compaction")
+        self.sh_pruning = st.get("sh_pruning")
         self.resumed_from = self.step
 
     def checkpoint(self) -> None:
@@ -521,20 +534,38 @@ class Trainer:
                         self.sh_degree(self.frac()) if sh_degree is None else sh_degree)
         return img.clamp(0, 1).cpu().numpy()
 
-    def subset_psnr(self, sh_degree: int | None = None) -> float:
-        """Mean PSNR over the held-out subset (at the schedule's SH degree unless one is given)."""
+    def subset_psnr(self, sh_degree: int | None = None, scale: float = 1.0) -> float:
+        """Mean PSNR over the held-out subset (at the schedule's SH degree unless one is given), at full
+        resolution or at `scale` of it (the images area-averaged down as the training views are)."""
         if self.eval_gt is None:
             self.eval_gt = [torch.from_numpy(load_image(c, self.scene.background, (c.width, c.height)))
                             for c in self.eval_cams]
+        cams, gts = self.eval_cams, self.eval_gt
+        if scale != 1.0:
+            import cv2
+
+            cams = [c.scaled(scale) for c in self.eval_cams]
+            key = round(scale, 6)
+            if key not in self.eval_gt_scaled:
+                self.eval_gt_scaled[key] = [torch.from_numpy(np.ascontiguousarray(cv2.resize(
+                    g.numpy(), (c.width, c.height), interpolation=cv2.INTER_AREA))) for g, c in zip(gts, cams,
+                                                                                                  strict=True)]
+            gts = self.eval_gt_scaled[key]
         return float(np.mean([psnr(torch.from_numpy(self.render_np(c, sh_degree)), gt)
-                              for c, gt in zip(self.eval_cams, self.eval_gt, strict=True)]))
+                              for c, gt in zip(cams, gts, strict=True)]))
 
     def eval_subset(self) -> float | None:
+        """One point of the curve: held-out PSNR at full resolution and, where growth is judged at the training
+        resolution (judge_res="train"), also at that resolution (judge_psnr at judge_scale)."""
         if not self.eval_cams:
             return None
         t0 = time.perf_counter()
         val = self.subset_psnr()
-        self.curve.append({"t": round(self.elapsed, 3), "step": self.step, "psnr": val, "n_gaussians": self.n})
+        point = {"t": round(self.elapsed, 3), "step": self.step, "psnr": val, "n_gaussians": self.n}
+        if self.cfg.judge_res == "train":
+            s = self.res_scale(self.frac())
+            point.update(judge_scale=round(s, 6), judge_psnr=val if s >= 1.0 else self.subset_psnr(scale=s))
+        self.curve.append(point)
         self.timer.add("eval", time.perf_counter() - t0)
         return val
 
@@ -572,7 +603,8 @@ class Trainer:
         else:
             self.fresh()
         with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)
-            self.views.preload(sorted({self.res_scale(f0) for f0, _ in cfg.res_schedule} | {self.res_scale(0.0)}))
+            self.views.preload(sorted({self._floor_scale(s) for _, s in cfg.res_schedule} | {self.res_scale(0.0)}
+                                      | {self._floor_scale(1.0)}))
         stopped = "budget"
         eval_every = cfg.max_seconds / max(1, cfg.eval_points)
         next_eval = (math.floor(self.elapsed / eval_every) + 1) * eval_every if self.curve else 0.0
@@ -588,6 +620,8 @@ class Trainer:
                     "refined" if self.refine is not None else "budget"
                 break
             ctx.check_cancel()
+            if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at and self.refine is not None:
+                self.prune_sh()  # the rest of the schedule tunes the kept bands
             if self.elapsed >= next_eval:
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
@@ -623,7 +657,7 @@ class Trainer:
         if not self.growth["stopped"]:
             self.growth.update(stopped="schedule", n=self.n)
         psnr_now = self.eval_subset() if (not self.curve or self.curve[-1]["step"] != self.step) else psnr_now
-        if cfg.sh_prune_db > 0:
+        if cfg.sh_prune_db > 0 and self.sh_pruning is None:
             self.prune_sh()
         self.checkpoint()
         return self.finish()
@@ -648,9 +682,13 @@ class Trainer:
         if len(self.curve) < w + 1:
             return
         prev = self.curve[-1 - w]
-        full_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
-        gain = cur["psnr"] - prev["psnr"]
-        if not (full_res and cur["n_gaussians"] > prev["n_gaussians"]):
+        if c.judge_res == "train":  # both ends rendered at the resolution both trained at
+            same_res = "judge_psnr" in prev and prev.get("judge_scale") == cur.get("judge_scale")
+            gain = cur.get("judge_psnr", cur["psnr"]) - prev.get("judge_psnr", prev["psnr"])
+        else:
+            same_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
+            gain = cur["psnr"] - prev["psnr"]
+        if not (same_res and cur["n_gaussians"] > prev["n_gaussians"]):
             return
         if gain >= c.grow_min_db * w:
             self.growth["misses"] = 0
@@ -661,6 +699,7 @@ class Trainer:
             self.budget = self.n
             self.growth.update(stopped="psnr", n=self.n, t=cur["t"], gain_db=round(gain, 4),
                                grew_from=prev["n_gaussians"], window=w)
+            self.compact(cur.get("judge_scale", 1.0) if c.judge_res == "train" else 1.0)
             self._start_refine(f, cur["t"])
 
     def _start_refine(self, f: float, t: float) -> None:
@@ -673,6 +712,66 @@ class Trainer:
         end = min(c.max_seconds, t * (1.0 + c.refine_frac))
         self.refine = (t, f, end)
         self.growth["refine_until"] = round(end, 3)
+
+    def contributions(self, scale: float) -> torch.Tensor:
+        """Each gaussian's summed blending weight (Σ over pixels of α·T) over up to compact_views training
+        views at `scale`: the gradient of the image's sum with respect to a flat colour, which enters the
+        image linearly (image = Σ weight × colour), so one backward pass per view gives every weight."""
+        cams, _ = self.views.level(scale)
+        k = min(len(cams), max(1, self.cfg.compact_views))
+        picks = [cams[i * len(cams) // k] for i in range(k)]
+        p = {key: v.detach() for key, v in self.params.items()}
+        sh0 = torch.zeros_like(p["sh0"]).requires_grad_(True)  # colour 0.5 everywhere: no clamp is active
+        acc = torch.zeros(self.n)
+        for cam in picks:
+            img, _ = render({**p, "sh0": sh0}, CamT.from_camera(cam, self.dev), self.backend,
+                            torch.zeros(3, device=self.dev), 0)
+            img[..., 0].sum().backward()
+            acc += sh0.grad[:, 0, 0].detach().cpu()
+            sh0.grad = None
+        return acc
+
+    @torch.no_grad()
+    def _keep_rows(self, keep: torch.Tensor) -> None:
+        params = {k: self.params[k].detach()[keep].contiguous().requires_grad_(True) for k in PARAM_NAMES}
+        self.opt.replace(params, keep, None)
+        self.params = params
+        self.grad_acc = torch.zeros(self.n)
+        self.grad_cnt = torch.zeros(self.n)
+
+    def compact(self, scale: float = 1.0) -> None:
+        """Drops the least-contributing gaussians while the held-out subset loses < compact_db (measured at
+        `scale`, the resolution the model was judged at, before the refinement that recovers most of it). The
+        count is the budget from here on."""
+        c = self.cfg
+        if c.compact_db <= 0 or not self.eval_cams or not c.compact_keep:
+            return
+        t0 = time.perf_counter()
+        with self.timer("compact"):
+            n0 = self.n
+            order = torch.argsort(self.contributions(scale), descending=True)
+            with torch.no_grad():
+                base = self.subset_psnr(scale=scale)
+                full = {k: v for k, v in self.params.items()}
+                chosen, loss = 1.0, 0.0
+                for frac in sorted(c.compact_keep):
+                    rows = order[: max(1, int(frac * n0))]
+                    self.params = {k: v[rows] for k, v in full.items()}
+                    drop = base - self.subset_psnr(scale=scale)
+                    if drop < c.compact_db:
+                        chosen, loss = frac, drop
+                        break
+                self.params = full
+            if chosen < 1.0:
+                keep = torch.zeros(n0, dtype=torch.bool)
+                keep[order[: max(1, int(chosen * n0))]] = True
+                self._keep_rows(keep)
+                self.budget = self.n
+        # training work (the contribution pass and the choice), so it counts in the training time
+        self.elapsed += time.perf_counter() - t0
+        self.compaction = {"from": n0, "to": self.n, "kept": chosen, "cost_db": round(loss, 4),
+                           "bar_db": c.compact_db, "scale": scale}
+        self.growth["n"] = self.n
 
     @torch.no_grad()
     def prune_sh(self) -> None:
@@ -710,7 +809,13 @@ class Trainer:
         # balanced's second half); it has its own end, so a flat stretch inside it is no reason to stop
         if growing or self.refine is not None or len(self.curve) < c.plateau_patience + 1:
             return False
-        recent = [x["psnr"] for x in self.curve[-(c.plateau_patience + 1):]]
+        last = self.curve[-(c.plateau_patience + 1):]
+        if c.judge_res == "train":  # read at the scale trained, and only across evaluations at one scale
+            if len({x.get("judge_scale") for x in last}) > 1:
+                return False
+            recent = [x.get("judge_psnr", x["psnr"]) for x in last]
+        else:
+            recent = [x["psnr"] for x in last]
         return max(recent[1:]) - recent[0] < c.plateau_db
 
     def train_step(self, f: float) -> None:
@@ -799,7 +904,7 @@ class Trainer:
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
             "init": self.init, "val_views": self.val_views,
-            "growth": self.growth, "sh_pruning": self.sh_pruning,
+            "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,
