@@ -127,11 +127,12 @@ PRESETS: dict[str, GaussiansConfig] = {
         preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
-    # sizes the model from the scene (SfM points, or pixels per view), grows it only while held-out PSNR
-    # improves (two rounds together under 0.2 dB freeze it), refines for a third of the time growth took once
-    # growth stops paying (a count that hit the ceiling trains on to a plateau) and keeps only the SH bands
-    # worth 0.2 dB held-out (auto's target is 0.3 dB off the best fixed preset; compaction may spend up to 0.2
-    # of it); max_seconds is a cap, under half of quality's
+    # sizes the model from the scene (SfM points, or pixels per view) and grows it at half resolution only while
+    # held-out PSNR at that resolution improves (two rounds together under 0.2 dB freeze it); once growth stops
+    # paying it drops the least-contributing gaussians worth < 0.5 dB held-out and refines at full resolution
+    # for a third of the time growth took (a count that hit the ceiling trains on at full resolution to a
+    # plateau); the SH bands are kept only where they are worth 0.2 dB held-out, pruned at 0.8 of refinement so
+    # that its rest tunes the bands kept; max_seconds is a cap, under half of quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
