@@ -327,7 +327,7 @@ class Trainer:
         self.eval_cams = [held[i * len(held) // k].scaled(self.base) if self.base != 1 else held[i * len(held) // k]
                           for i in range(k)] if k else []
         self.eval_gt: list[torch.Tensor] | None = None
-        self.eval_gt_scaled: dict[float, list[torch.Tensor]] = {}
+        self.eval_views = Views(self.eval_cams, scene.background, 1.0)  # the held-out views at lower scales
         self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
         self.sh_cap: int | None = None  # SH degree kept after pruning
         self.sh_pruning: dict[str, Any] | None = None
@@ -542,15 +542,9 @@ class Trainer:
                             for c in self.eval_cams]
         cams, gts = self.eval_cams, self.eval_gt
         if scale != 1.0:
-            import cv2
-
-            cams = [c.scaled(scale) for c in self.eval_cams]
-            key = round(scale, 6)
-            if key not in self.eval_gt_scaled:
-                self.eval_gt_scaled[key] = [torch.from_numpy(np.ascontiguousarray(cv2.resize(
-                    g.numpy(), (c.width, c.height), interpolation=cv2.INTER_AREA))) for g, c in zip(gts, cams,
-                                                                                                  strict=True)]
-            gts = self.eval_gt_scaled[key]
+            if scale not in self.eval_views.cache:
+                self.eval_views.preload([scale])
+            cams, gts = self.eval_views.level(scale)
         return float(np.mean([psnr(torch.from_numpy(self.render_np(c, sh_degree)), gt)
                               for c, gt in zip(cams, gts, strict=True)]))
 
@@ -752,7 +746,7 @@ class Trainer:
             order = torch.argsort(self.contributions(scale), descending=True)
             with torch.no_grad():
                 base = self.subset_psnr(scale=scale)
-                full = {k: v for k, v in self.params.items()}
+                full = dict(self.params)
                 chosen, loss = 1.0, 0.0
                 for frac in sorted(c.compact_keep):
                     rows = order[: max(1, int(frac * n0))]
