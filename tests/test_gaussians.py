@@ -106,6 +106,32 @@ def test_loss_parity(ext):
     assert _rel(out["cpu"][1], out["torch"][1]) < RTOL
 
 
+def test_binning_lists_each_tile_front_to_back_ties_by_index(ext):
+    """The radix depth sort gives what a sort by (depth, index) gives, negative and tied depths included."""
+    g = torch.Generator().manual_seed(5)
+    n, W, H = 3000, 80, 48
+    m2 = torch.rand(n, 2, generator=g) * torch.tensor([W, H])
+    depth = torch.randn(n, generator=g) * 3
+    depth[::5] = 1.25  # ties
+    depth[1::9] = -0.5
+    ext_px = torch.rand(n, 2, generator=g) * 12
+    ext_px[::11] = 0.0  # culled
+    cn = torch.tensor([0.5, 0.0, 0.5]).repeat(n, 1)
+    out = ext.rasterize_forward(m2, cn, torch.rand(n, 3, generator=g), torch.rand(n, generator=g) * 0.3, depth,
+                                ext_px, torch.zeros(3), W, H)
+    offsets, ids = out[3].numpy(), out[4].numpy()
+    order = np.lexsort((np.arange(n), depth.numpy()))
+    m, e = m2.numpy(), ext_px.numpy()
+    tx, ty = (W + 15) // 16, (H + 15) // 16
+    x0, x1 = np.floor((m[:, 0] - e[:, 0]) / 16).clip(0), np.floor((m[:, 0] + e[:, 0]) / 16).clip(None, tx - 1)
+    y0, y1 = np.floor((m[:, 1] - e[:, 1]) / 16).clip(0), np.floor((m[:, 1] + e[:, 1]) / 16).clip(None, ty - 1)
+    live = (e[:, 0] > 0) & (e[:, 1] > 0)
+    for tile in range(tx * ty):
+        yy, xx = divmod(tile, tx)
+        want = [i for i in order if live[i] and x0[i] <= xx <= x1[i] and y0[i] <= yy <= y1[i]]
+        assert ids[offsets[tile]:offsets[tile + 1]].tolist() == want, tile
+    assert offsets[-1] == len(ids) > 0
+
 def test_adam_kernel_matches_reference(ext):
     g = torch.Generator().manual_seed(0)
     p0 = torch.randn(1000, generator=g)

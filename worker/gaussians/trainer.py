@@ -854,8 +854,9 @@ class Trainer:
                 g = g.detach()
                 g = torch.stack([g[:, 0] * cam.width * 0.5, g[:, 1] * cam.height * 0.5], dim=-1).norm(dim=-1)
                 vis = info["visible"].to(g.device)
-                self.grad_acc[vis.cpu()] += g[vis].cpu()
-                self.grad_cnt[vis.cpu()] += 1
+                # dense masked adds, not boolean indexing (4 gathers/scatters of ~100k rows each step)
+                self.grad_acc += torch.where(vis, g, 0.0).cpu()
+                self.grad_cnt += vis.cpu()
         with tm("optimizer"):
             self.opt.step()
         self.step += 1

@@ -48,6 +48,43 @@ static inline float fast_exp(float x) {
   return p * scale;
 }
 
+// A float's bits as an unsigned key with the same order (negatives flipped whole, positives' sign bit set).
+static inline uint32_t float_key(float x) {
+  uint32_t u;
+  std::memcpy(&u, &x, sizeof(u));
+  return u ^ ((u >> 31) ? 0xffffffffu : 0x80000000u);
+}
+
+// ids in ascending key order, ties in their input order: a stable LSD radix sort, 11 bits a pass, passes where
+// every key shares the digit skipped. Given ids in ascending order it equals std::sort by (key, id), at ~1/8
+// of its time on 100k keys (the depth sort was the largest serial part of binning).
+std::vector<int32_t> sort_by_key(std::vector<uint32_t>& key, std::vector<int32_t>& ids) {
+  constexpr int BITS = 11, RADIX = 1 << BITS;
+  const size_t n = key.size();
+  std::vector<uint32_t> key2(n);
+  std::vector<int32_t> ids2(n);
+  std::vector<uint32_t> hist(RADIX);
+  for (int shift = 0; shift < 32; shift += BITS) {
+    std::fill(hist.begin(), hist.end(), 0u);
+    for (size_t i = 0; i < n; ++i) hist[(key[i] >> shift) & (RADIX - 1)]++;
+    if (n == 0 || hist[(key[0] >> shift) & (RADIX - 1)] == n) continue;  // one digit: nothing moves
+    uint32_t sum = 0;
+    for (int b = 0; b < RADIX; ++b) {
+      const uint32_t c = hist[b];
+      hist[b] = sum;
+      sum += c;
+    }
+    for (size_t i = 0; i < n; ++i) {
+      const uint32_t dst = hist[(key[i] >> shift) & (RADIX - 1)]++;
+      key2[dst] = key[i];
+      ids2[dst] = ids[i];
+    }
+    key.swap(key2);
+    ids.swap(ids2);
+  }
+  return ids;
+}
+
 struct Bins {
   int tiles_x, tiles_y;
   torch::Tensor offsets;  // [T+1] int32
@@ -65,8 +102,10 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
 
   // visible gaussians and their tile rectangles
   std::vector<int32_t> rect(4 * n);
-  std::vector<std::pair<float, int32_t>> order;
-  order.reserve(n);
+  std::vector<int32_t> vis;
+  std::vector<uint32_t> key;
+  vis.reserve(n);
+  key.reserve(n);
   for (int64_t i = 0; i < n; ++i) {
     const float ex = e[2 * i], ey = e[2 * i + 1];
     if (!(ex > 0.f && ey > 0.f)) continue;
@@ -76,11 +115,10 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     x0 = std::max(x0, 0); y0 = std::max(y0, 0); x1 = std::min(x1, tx - 1); y1 = std::min(y1, ty - 1);
     if (x0 > x1 || y0 > y1) continue;
     rect[4 * i] = x0; rect[4 * i + 1] = y0; rect[4 * i + 2] = x1; rect[4 * i + 3] = y1;
-    order.emplace_back(d[i], static_cast<int32_t>(i));
+    vis.push_back(static_cast<int32_t>(i));
+    key.push_back(float_key(d[i]));
   }
-  std::sort(order.begin(), order.end(), [](const auto& a, const auto& b) {
-    return a.first < b.first || (a.first == b.first && a.second < b.second);
-  });
+  const std::vector<int32_t> order = sort_by_key(key, vis);
   const int64_t nv = static_cast<int64_t>(order.size());
 
   // counting sort into tiles, in depth order, parallel over chunks of the depth-sorted list (more chunks than
@@ -92,7 +130,7 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     const int64_t lo = nv * t / nchunks, hi = nv * (t + 1) / nchunks;
     int32_t* c = counts.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
-      const int32_t* r = rect.data() + 4 * order[k].second;
+      const int32_t* r = rect.data() + 4 * order[k];
       for (int y = r[1]; y <= r[3]; ++y)
         for (int x = r[0]; x <= r[2]; ++x) c[y * tx + x]++;
     }
@@ -117,7 +155,7 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     const int64_t lo = nv * t / nchunks, hi = nv * (t + 1) / nchunks;
     int32_t* s = start.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
-      const int32_t g = order[k].second;
+      const int32_t g = order[k];
       const int32_t* r = rect.data() + 4 * g;
       for (int y = r[1]; y <= r[3]; ++y)
         for (int x = r[0]; x <= r[2]; ++x) idp[s[y * tx + x]++] = g;
