@@ -166,59 +166,35 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
 
 }  // namespace
 
-// Float vectors of LANES lanes (GCC/Clang vector extensions). With AVX-512 a vector is a whole tile row
-// (16 lanes); otherwise half a row (8 lanes: AVX2 with -march=native/-mavx2, SSE pairs otherwise), and a
-// gaussian that misses one half of a row skips it.
-#if defined(__AVX512F__)
-constexpr int LANES = 16;
-#else
-constexpr int LANES = 8;
-#endif
-constexpr int HPR = TILE / LANES;  // vectors per tile row
-typedef float vf __attribute__((vector_size(4 * LANES)));
-typedef int32_t vi __attribute__((vector_size(4 * LANES)));
-static inline vf splat(float x) { return vf{} + x; }
-static inline vi splati(int32_t x) { return vi{} + x; }
-static inline float hsum(vf v) {
-  float s[LANES];
-  for (int l = 0; l < LANES; ++l) s[l] = v[l];
-  for (int w = LANES / 2; w > 0; w /= 2)
-    for (int l = 0; l < w; ++l) s[l] += s[l + w];
-  return s[0];
-}
-static inline int32_t hsumi(vi v) {
-  int32_t s = 0;
-  for (int l = 0; l < LANES; ++l) s += v[l];
-  return s;
-}
-static inline vf vmin(vf a, vf b) { return a < b ? a : b; }
-static inline vf vmax(vf a, vf b) { return a > b ? a : b; }
-static inline vf vabs(vf a) { return (vf)((vi)a & splati(0x7fffffff)); }
-// pixel centres of one vector of a row: x0 + 0.5, x0 + 1.5, ...
-static inline vf lane_centres(float x0) {
-  vf v;
-  for (int l = 0; l < LANES; ++l) v[l] = x0 + static_cast<float>(l) + 0.5f;
-  return v;
-}
+// 8-wide float vectors (GCC/Clang vector extensions: AVX2 with -march=native/-mavx2, SSE pairs otherwise).
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+static inline v8f splat(float x) { return v8f{x, x, x, x, x, x, x, x}; }
+static inline v8i splati(int32_t x) { return v8i{x, x, x, x, x, x, x, x}; }
+static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
+static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
+static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
+static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
+static inline v8f vabs(v8f a) { return (v8f)((v8i)a & splati(0x7fffffff)); }
 
 // exp for x <= 0 (same polynomial as fast_exp)
-static inline vf vexp(vf x) {
+static inline v8f vexp(v8f x) {
   x = vmax(x, splat(-87.0f));
-  const vf y = x * 1.44269504088896341f + 0.5f;
-  const vi fi = __builtin_convertvector(y + 128.0f, vi) - 128;  // floor (argument is positive)
-  const vf fn = __builtin_convertvector(fi, vf);
-  const vf r = x - fn * 0.693359375f + fn * 2.12194440e-4f;
-  vf p = splat(1.9875691500e-4f);
+  const v8f y = x * 1.44269504088896341f + 0.5f;
+  const v8i fi = __builtin_convertvector(y + 128.0f, v8i) - 128;  // floor (argument is positive)
+  const v8f fn = __builtin_convertvector(fi, v8f);
+  const v8f r = x - fn * 0.693359375f + fn * 2.12194440e-4f;
+  v8f p = splat(1.9875691500e-4f);
   p = p * r + 1.3981999507e-3f;
   p = p * r + 8.3334519073e-3f;
   p = p * r + 4.1665795894e-2f;
   p = p * r + 1.6666665459e-1f;
   p = p * r + 5.0000001201e-1f;
   p = p * r * r + r + 1.0f;
-  return p * (vf)((fi + 127) << 23);
+  return p * (v8f)((fi + 127) << 23);
 }
 
-constexpr int NV = NPIX / LANES;  // vectors per tile: row r, half h -> HPR r + h
+constexpr int NV = NPIX / 8;  // vectors per tile: row r, half h -> 2 r + h
 
 // rows [r0, r1] and halves [h0, h1] of the tile that the gaussian's box may touch (0.5 px margin)
 static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int y0, int& r0, int& r1, int& h0,
@@ -229,8 +205,8 @@ static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int
   r1 = std::min(TILE - 1, static_cast<int>(std::floor(hi_y)));
   const float lo_x = mx - ex - 0.5f - static_cast<float>(x0) - 0.5f;
   const float hi_x = mx + ex + 0.5f - static_cast<float>(x0) - 0.5f;
-  h0 = HPR > 1 && lo_x > 7.0f ? 1 : 0;
-  h1 = HPR > 1 && hi_x >= 8.0f ? 1 : 0;
+  h0 = lo_x > 7.0f ? 1 : 0;
+  h1 = hi_x < 8.0f ? 0 : 1;
   return r0 <= r1 && h0 <= h1 && hi_x >= 0.f && lo_x <= 15.f;
 }
 
@@ -243,8 +219,8 @@ static inline bool row_span(float mx, float dy, float a, float b, float c, float
   const float sq = std::sqrt(disc);
   const float xl = mx + (-b * dy - sq) / a - 0.5f - static_cast<float>(x0);
   const float xr = mx + (-b * dy + sq) / a + 0.5f - static_cast<float>(x0);
-  h0 = std::max(hb0, HPR > 1 && xl > 7.5f ? 1 : 0);
-  h1 = std::min(hb1, HPR > 1 && xr >= 8.5f ? 1 : 0);
+  h0 = std::max(hb0, xl > 7.5f ? 1 : 0);
+  h1 = std::min(hb1, xr < 8.5f ? 0 : 1);
   return h0 <= h1 && xr >= 0.5f && xl <= 15.5f;
 }
 
@@ -280,16 +256,16 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
 
 #pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
   for (int tile = 0; tile < ntiles; ++tile) {
-    vf T[NV], CR[NV], CG[NV], CB[NV], LK[NV];
-    vi ACT[NV];
+    v8f T[NV], CR[NV], CG[NV], CB[NV], LK[NV];
+    v8i ACT[NV];
     const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-    vf pxh[HPR];
-    for (int h = 0; h < HPR; ++h) pxh[h] = lane_centres(static_cast<float>(x0 + LANES * h));
+    const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
+    const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
     int n_active = 0;
     for (int v = 0; v < NV; ++v) {
       T[v] = splat(1.f); CR[v] = CG[v] = CB[v] = splat(0.f); LK[v] = splat(-1.f);
-      const int y = y0 + v / HPR;
-      const vf xs = pxh[v % HPR] - 0.5f;
+      const int y = y0 + v / 2;
+      const v8f xs = pxh[v & 1] - 0.5f;
       ACT[v] = (xs < static_cast<float>(W)) & splati(y < H ? -1 : 0);
       n_active -= hsumi(ACT[v]);
     }
@@ -302,8 +278,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
       const float o = op[g];
       const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
-      const vf kf = splat(static_cast<float>(k - s));
-      vi dead = splati(0);
+      const v8f kf = splat(static_cast<float>(k - s));
+      v8i dead = splati(0);
       const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
       for (int row = r0; row <= r1; ++row) {
         const float dy = static_cast<float>(y0 + row) + 0.5f - my;
@@ -311,15 +287,15 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
         if (!row_span(mx, dy, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
         const float cdy = -0.5f * c * dy * dy;
         for (int h = rh0; h <= rh1; ++h) {
-          const int v = HPR * row + h;
-          const vf dx = pxh[h] - mx;
-          const vf power = -0.5f * a * dx * dx - b * dy * dx + cdy;
-          const vf alpha = vmin(splat(ALPHA_MAX), o * vexp(vmin(power, splat(0.f))));
-          const vi valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
-          const vf next_t = T[v] * (1.f - alpha);
-          const vi term = valid & (next_t <= T_MIN);
-          const vi contrib = valid & ~term;
-          const vf w = contrib ? alpha * T[v] : splat(0.f);
+          const int v = 2 * row + h;
+          const v8f dx = pxh[h] - mx;
+          const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
+          const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp(vmin(power, splat(0.f))));
+          const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
+          const v8f next_t = T[v] * (1.f - alpha);
+          const v8i term = valid & (next_t <= T_MIN);
+          const v8i contrib = valid & ~term;
+          const v8f w = contrib ? alpha * T[v] : splat(0.f);
           CR[v] += w * r; CG[v] += w * gg; CB[v] += w * bb;
           T[v] = contrib ? next_t : T[v];
           LK[v] = contrib ? kf : LK[v];
@@ -330,10 +306,10 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       n_active -= hsumi(dead);
     }
     for (int v = 0; v < NV; ++v) {
-      const int y = y0 + v / HPR;
+      const int y = y0 + v / 2;
       if (y >= H) continue;
-      for (int l = 0; l < LANES; ++l) {
-        const int x = x0 + LANES * (v % HPR) + l;
+      for (int l = 0; l < 8; ++l) {
+        const int x = x0 + 8 * (v & 1) + l;
         if (x >= W) continue;
         const int pix = y * W + x;
         img[3 * pix] = CR[v][l] + T[v][l] * bg[0];
@@ -390,13 +366,13 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     for (int tile = 0; tile < ntiles; ++tile) {
       const int s = off[tile];
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
-      vf T[NV], SR[NV], SG[NV], SB[NV], DR[NV], DG[NV], DB[NV], LK[NV], BGD[NV];
+      v8f T[NV], SR[NV], SG[NV], SB[NV], DR[NV], DG[NV], DB[NV], LK[NV], BGD[NV];
       int kmax = s - 1;
       for (int v = 0; v < NV; ++v) {
         SR[v] = SG[v] = SB[v] = splat(0.f);
-        const int y = y0 + v / HPR;
-        for (int l = 0; l < LANES; ++l) {
-          const int x = x0 + LANES * (v % HPR) + l;
+        const int y = y0 + v / 2;
+        for (int l = 0; l < 8; ++l) {
+          const int x = x0 + 8 * (v & 1) + l;
           if (x >= W || y >= H) {
             T[v][l] = 1.f; DR[v][l] = DG[v][l] = DB[v][l] = 0.f; LK[v][l] = -1.f; BGD[v][l] = 0.f;
             continue;
@@ -411,8 +387,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           gb[0] += tf * d0; gb[1] += tf * d1; gb[2] += tf * d2;
         }
       }
-      vf pxh[HPR];
-      for (int h = 0; h < HPR; ++h) pxh[h] = lane_centres(static_cast<float>(x0 + LANES * h));
+      const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
+      const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
       for (int k = kmax; k >= s; --k) {
         const int g = idp[k];
         const float mx = m[2 * g], my = m[2 * g + 1];
@@ -421,40 +397,40 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
         const float o = op[g];
         const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
-        const vf kf = splat(static_cast<float>(k - s));
-        vf s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
+        const v8f kf = splat(static_cast<float>(k - s));
+        v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
             s_g = s_mx, s_bb = s_mx, s_abs = s_mx;
-        const vf zero = splat(0.f);
+        const v8f zero = splat(0.f);
         const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
         for (int row = r0; row <= r1; ++row) {
           const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
           int rh0, rh1;
           if (!row_span(mx, dyf, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
-          const vf dy = splat(dyf);
+          const v8f dy = splat(dyf);
           const float cdy = -0.5f * c * dyf * dyf;
           for (int hh = rh0; hh <= rh1; ++hh) {
-            const int v = HPR * row + hh;
-            const vf dx = pxh[hh] - mx;
-            const vf power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
-            const vf ex = vexp(vmin(power, zero));
-            const vf raw = o * ex;
-            const vf alpha = vmin(splat(ALPHA_MAX), raw);
-            const vi valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
-            const vf one_m = 1.f - alpha;
-            const vf tb = valid ? T[v] / one_m : T[v];
-            const vf w = valid ? alpha * tb : zero;
+            const int v = 2 * row + hh;
+            const v8f dx = pxh[hh] - mx;
+            const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
+            const v8f ex = vexp(vmin(power, zero));
+            const v8f raw = o * ex;
+            const v8f alpha = vmin(splat(ALPHA_MAX), raw);
+            const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
+            const v8f one_m = 1.f - alpha;
+            const v8f tb = valid ? T[v] / one_m : T[v];
+            const v8f w = valid ? alpha * tb : zero;
             s_r += w * DR[v]; s_g += w * DG[v]; s_bb += w * DB[v];
-            const vf dla = tb * ((r - SR[v]) * DR[v] + (gg - SG[v]) * DG[v] + (bb - SB[v]) * DB[v]) -
+            const v8f dla = tb * ((r - SR[v]) * DR[v] + (gg - SG[v]) * DG[v] + (bb - SB[v]) * DB[v]) -
                             BGD[v] / one_m;
-            const vf dl_dalpha = valid ? dla : zero;
+            const v8f dl_dalpha = valid ? dla : zero;
             SR[v] = valid ? alpha * r + one_m * SR[v] : SR[v];
             SG[v] = valid ? alpha * gg + one_m * SG[v] : SG[v];
             SB[v] = valid ? alpha * bb + one_m * SB[v] : SB[v];
             T[v] = tb;
-            const vi live = valid & (raw <= ALPHA_MAX);
-            const vf dpow = live ? alpha * dl_dalpha : zero;
+            const v8i live = valid & (raw <= ALPHA_MAX);
+            const v8f dpow = live ? alpha * dl_dalpha : zero;
             s_o += live ? ex * dl_dalpha : zero;
-            const vf gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
+            const v8f gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
             s_mx += gmx; s_my += gmy;
             s_abs += vabs(gmx) + vabs(gmy);
             s_a += -0.5f * dpow * dx * dx;
