@@ -132,6 +132,22 @@ def test_binning_lists_each_tile_front_to_back_ties_by_index(ext):
         assert ids[offsets[tile]:offsets[tile + 1]].tolist() == want, tile
     assert offsets[-1] == len(ids) > 0
 
+def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
+    """A camera with its principal point moved and a smaller image renders that window of the whole view:
+    the tile grid differs, what each pixel sums does not, except where the Jacobian's clamp (the image plus
+    0.3 tan(fov/2) around the principal point, gsplat's rule) differs for gaussians centred far outside the
+    window. The old clamp, ±1.3 tan(fov/2) around the optical axis, was off by 0.05 here."""
+    cam = B.CamT(_cam(70, 52).viewmat, 48.0, 50.0, 36.0, 25.0, 70, 52)
+    p = _params(200, 4)
+    full, _ = B.render(p, cam, "cpu", torch.tensor([0.2, 0.3, 0.4]), 3)
+    for x0, y0 in ((24, 24), (8, 18), (3, 2)):
+        view = B.CamT(cam.viewmat, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, 35, 26)
+        img, _ = B.render(p, view, "cpu", torch.tensor([0.2, 0.3, 0.4]), 3)
+        d = (img - full[y0:y0 + 26, x0:x0 + 35]).abs()
+        assert float(d.max()) < 0.01 and float((d < 1e-4).float().mean()) > 0.75
+    assert float(full.std()) > 0.05  # the view is not empty
+
+
 def test_adam_kernel_matches_reference(ext):
     g = torch.Generator().manual_seed(0)
     p0 = torch.randn(1000, generator=g)
@@ -441,6 +457,32 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     assert not tr2._plateau(late)
     tr2.curve += [point(t_full + 90 + 30 * i, 25.0 + cfg.plateau_db / 4 * i, 1.0, tr2.n) for i in range(1, 4)]
     assert tr2._plateau(late)
+
+
+def test_auto_evaluates_growth_at_one_phase_of_the_densification_cycle(tmp_path, datasets):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
+    cfg = make_config("auto", {"init_random": 500, "min_budget": 1000})
+    assert cfg.eval_before_densify and not PRESETS["balanced"].eval_before_densify
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    every, f = cfg.densify_every, cfg.densify_until_frac / 2
+    due = []
+    for step in range(cfg.densify_from_step, cfg.densify_from_step + 3 * every):
+        tr.step = step
+        if tr._at_eval_phase(f):
+            due.append(step)
+    # while growing: only the step before a densification (the loop's next step densifies)
+    assert due and all((s + 1) % every == 0 for s in due) and len(due) == 3
+    tr.step = 7
+    assert tr._at_eval_phase(cfg.densify_until_frac)  # growth's schedule is over: any step
+    tr.growth["stopped"] = "psnr"
+    assert tr._at_eval_phase(f)  # the count is frozen: any step
+    fixed = Trainer(scene, tmp_path, make_config("balanced"), StageContext(out_dir=tmp_path))
+    fixed.fresh()
+    fixed.step = 7
+    assert fixed._at_eval_phase(f)  # the fixed presets evaluate on the clock
 
 
 def test_auto_sizes_a_sparse_sfm_model_by_its_pixels_the_fixed_presets_by_its_points(datasets):

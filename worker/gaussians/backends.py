@@ -107,13 +107,14 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
     z = pc[:, 2]
     zc = z.clamp_min(near)
     x, y = pc[:, 0], pc[:, 1]
-    limx = 1.3 * 0.5 * cam.width / cam.fx
-    limy = 1.3 * 0.5 * cam.height / cam.fy
+    # clamp x/z, y/z to the image's bounds plus 0.3 of the half field of view (as gsplat does)
+    lx0, lx1 = (cam.cx + 0.15 * cam.width) / cam.fx, (cam.width - cam.cx + 0.15 * cam.width) / cam.fx
+    ly0, ly1 = (cam.cy + 0.15 * cam.height) / cam.fy, (cam.height - cam.cy + 0.15 * cam.height) / cam.fy
     u = x / zc
     v = y / zc
     means2d = torch.stack([cam.fx * u + cam.cx, cam.fy * v + cam.cy], dim=-1)
-    uc = u.clamp(-limx, limx)
-    vc = v.clamp(-limy, limy)
+    uc = u.clamp(-lx0, lx1)
+    vc = v.clamp(-ly0, ly1)
     iz = 1.0 / zc
     zero = torch.zeros_like(iz)
     J = torch.stack([cam.fx * iz, zero, -cam.fx * uc * iz, zero, cam.fy * iz, -cam.fy * vc * iz],

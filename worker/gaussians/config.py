@@ -91,6 +91,9 @@ class GaussiansConfig:
     scale_reg: float = 0.0
     # evaluation, early stop, checkpoints
     eval_points: int = 12  # held-out PSNR samples over the budget (the PSNR-vs-time curve)
+    # while the count grows, a due evaluation waits (at most densify_every steps) for the step before a
+    # densification, so the evaluations the growth rule compares are all the same number of steps past one
+    eval_before_densify: bool = False
     eval_views: int = 8  # size of the held-out subset used during training
     # where that subset comes from: "test" (test views: fine for a curve that only reports) or "train"
     # (~10 % of the training views, at most eval_views, held out of training: the views the auto rules
@@ -137,7 +140,7 @@ PRESETS: dict[str, GaussiansConfig] = {
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         refine_frac=0.33, sh_prune_db=0.2, sh_prune_at=0.8, eval_from="train", judge_res="train",
-        full_res_after_growth=True, compact_db=0.5,
+        full_res_after_growth=True, compact_db=0.5, eval_before_densify=True,
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
         res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),

@@ -616,7 +616,7 @@ class Trainer:
             ctx.check_cancel()
             if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at and self.refine is not None:
                 self.prune_sh()  # the rest of the schedule tunes the kept bands
-            if self.elapsed >= next_eval:
+            if self.elapsed >= next_eval and self._at_eval_phase(f):
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
                 if cfg.growth == "while_improving":
@@ -655,6 +655,19 @@ class Trainer:
             self.prune_sh()
         self.checkpoint()
         return self.finish()
+
+    def _at_eval_phase(self, f: float) -> bool:
+        """Whether a due evaluation may run at this step. With eval_before_densify, while the count grows
+        it waits for the step before a densification, so every evaluation the growth rule compares sees the
+        model the same number of steps after the last one. Right after a split the new gaussians have not
+        settled: the evaluation that froze fox's v7a run came at the step of a densification, 0.39 dB under
+        the one before it."""
+        c = self.cfg
+        if not (c.eval_before_densify and c.densify_every) or self.growth["stopped"]:
+            return True
+        if f >= c.densify_until_frac or self.step + 1 < c.densify_from_step:
+            return True
+        return (self.step + 1) % c.densify_every == 0
 
     def _gate_growth(self, f: float) -> None:
         """Freezes the gaussian count where growth stopped paying: over the last grow_window held-out

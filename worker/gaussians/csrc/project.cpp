@@ -1,6 +1,7 @@
 // Fused per-gaussian stages for the CPU backend: EWA projection + SH colour (forward and backward) and Adam.
 // Same maths as backends.project / backends.eval_sh (the torch reference used by the parity tests):
-// colours use the view direction without gradient to the means, the Jacobian clamps x/z, y/z to 1.3 tan(fov/2).
+// colours use the view direction without gradient to the means, the Jacobian clamps x/z, y/z to the image
+// plus 0.3 tan(fov/2) on each side.
 #include <torch/extension.h>
 
 #include <omp.h>
@@ -37,7 +38,8 @@ inline int sh_basis(int degree, float x, float y, float z, float* b) {
 
 struct Cam {
   float R[9], t[3], campos[3];
-  float fx, fy, cx, cy, limx, limy, near, blur;
+  float fx, fy, cx, cy, near, blur;
+  float lx0, lx1, ly0, ly1;  // the Jacobian's clamp on x/z, y/z: [-lx0, lx1] x [-ly0, ly1]
   int W, H;
 };
 
@@ -52,8 +54,10 @@ Cam make_cam(const torch::Tensor& viewmat, double fx, double fy, double cx, doub
   }
   for (int j = 0; j < 3; ++j) c.campos[j] = -(c.R[j] * c.t[0] + c.R[3 + j] * c.t[1] + c.R[6 + j] * c.t[2]);
   c.fx = fx; c.fy = fy; c.cx = cx; c.cy = cy; c.W = W; c.H = H; c.near = near; c.blur = blur;
-  c.limx = 1.3f * 0.5f * W / fx;
-  c.limy = 1.3f * 0.5f * H / fy;
+  // the image's own bounds around the principal point plus 0.3 of the half field of view (gsplat's rule;
+  // 1.3 tan(fov/2) when the principal point is centred), so an off-centre view (a crop) clamps at its edges
+  c.lx0 = cx / fx + 0.15f * W / fx; c.lx1 = (W - cx) / fx + 0.15f * W / fx;
+  c.ly0 = cy / fy + 0.15f * H / fy; c.ly1 = (H - cy) / fy + 0.15f * H / fy;
   return c;
 }
 
@@ -110,8 +114,8 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     pm2[2 * i] = cam.fx * u + cam.cx;
     pm2[2 * i + 1] = cam.fy * v + cam.cy;
     pdep[i] = z;
-    const float uc = std::min(std::max(u, -cam.limx), cam.limx);
-    const float vc = std::min(std::max(v, -cam.limy), cam.limy);
+    const float uc = std::min(std::max(u, -cam.lx0), cam.lx1);
+    const float vc = std::min(std::max(v, -cam.ly0), cam.ly1);
     const float iz = 1.f / zc;
     const float J00 = cam.fx * iz, J02 = -cam.fx * uc * iz, J11 = cam.fy * iz, J12 = -cam.fy * vc * iz;
     // JW (2x3) = J @ R
@@ -220,9 +224,9 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     const float z = R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + cam.t[2];
     const float iz = 1.f / z;
     const float u = x * iz, v = y * iz;
-    const bool inx = u > -cam.limx && u < cam.limx, iny = v > -cam.limy && v < cam.limy;
-    const float uc = std::min(std::max(u, -cam.limx), cam.limx);
-    const float vc = std::min(std::max(v, -cam.limy), cam.limy);
+    const bool inx = u > -cam.lx0 && u < cam.lx1, iny = v > -cam.ly0 && v < cam.ly1;
+    const float uc = std::min(std::max(u, -cam.lx0), cam.lx1);
+    const float vc = std::min(std::max(v, -cam.ly0), cam.ly1);
     const float J00 = cam.fx * iz, J02 = -cam.fx * uc * iz, J11 = cam.fy * iz, J12 = -cam.fy * vc * iz;
     float JW[6];
     for (int j = 0; j < 3; ++j) {
