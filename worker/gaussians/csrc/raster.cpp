@@ -56,8 +56,8 @@ static inline uint32_t float_key(float x) {
 }
 
 // ids in ascending key order, ties in their input order: a stable LSD radix sort, 11 bits a pass, passes where
-// every key shares the digit skipped. Given ids in ascending order it equals std::sort by (key, id), at ~1/8
-// of its time on 100k keys (the depth sort was the largest serial part of binning).
+// every key shares the digit skipped. Given ids in ascending order it equals std::sort by (key, id); binning
+// with it took 4.3 ms a step instead of 7.9 on 84k gaussians (docs/benchmarks/kernels).
 std::vector<int32_t> sort_by_key(std::vector<uint32_t>& key, std::vector<int32_t>& ids) {
   constexpr int BITS = 11, RADIX = 1 << BITS;
   const size_t n = key.size();
