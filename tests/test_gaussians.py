@@ -132,6 +132,7 @@ def test_binning_lists_each_tile_front_to_back_ties_by_index(ext):
         assert ids[offsets[tile]:offsets[tile + 1]].tolist() == want, tile
     assert offsets[-1] == len(ids) > 0
 
+
 def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
     """A camera with its principal point moved and a smaller image renders that window of the whole view:
     the tile grid differs, what each pixel sums does not, except where the Jacobian's clamp (the image plus
