@@ -162,9 +162,12 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
           methods: str = typer.Option("", help="speed-accuracy, stability, size: comma list of methods"),
           presets: str = typer.Option("", help="speed-accuracy: comma list of presets"),
           charts: bool = typer.Option(False, "--charts", help="speed-accuracy, stability, size: run nothing, "
-                                                               "redraw the CSV, JSON and charts from --out's runs")):
+                                                               "redraw the CSV, JSON and charts from --out's runs"),
+          keep_stale: bool = typer.Option(False, "--keep-stale", help="speed-accuracy, stability, size: reuse a "
+                                          "finished run made by other engine code (by default it runs again)")):
     """Benchmarks: write JSON, CSV and PNG charts under --out. The multi-run suites resume: a run already
-    finished under --out is reused, so a grid can be completed in parts with the filters."""
+    finished under --out by the same engine code is reused, so a grid can be completed in parts with the
+    filters."""
     import importlib
     import inspect
 
@@ -181,11 +184,11 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
     fn = getattr(mod, f"run_{module_name}_bench")
     out.mkdir(parents=True, exist_ok=True)
     filters = {k: v for k, v in (("datasets", datasets), ("methods", methods), ("presets", presets),
-                                 ("charts_only", charts)) if v}
+                                 ("charts_only", charts), ("keep_stale", keep_stale)) if v}
     accepted = inspect.signature(fn).parameters
     bad = [k for k in filters if k not in accepted]
     if bad:
-        flags = ", ".join("--charts" if k == "charts_only" else f"--{k}" for k in bad)
+        flags = ", ".join({"charts_only": "--charts", "keep_stale": "--keep-stale"}.get(k, f"--{k}") for k in bad)
         typer.echo(f"error: suite {suite!r} takes no {flags}", err=True)
         raise typer.Exit(2)
     try:

@@ -68,10 +68,10 @@ def test_auto_targets_compare_against_the_best_fixed_preset():
 
 
 def test_a_finished_run_is_reused_only_for_the_same_request(tmp_path):
-    from worker.bench.common import finished_run, run_reconstruct
+    from worker.bench.common import engine_fingerprint, finished_run, run_reconstruct
 
     report = {"status": "succeeded", "method": "gaussians", "preset": "preview", "options": {"max_seconds": 5},
-              "seed": 0, "wall_seconds": 12.5}
+              "seed": 0, "wall_seconds": 12.5, "engine": {"source_sha": engine_fingerprint("gaussians")}}
     (tmp_path / "eval").mkdir()
     (tmp_path / "report.json").write_text(json.dumps(report))
     (tmp_path / "eval" / "metrics.json").write_text(json.dumps({"psnr": 25.0}))
@@ -82,6 +82,44 @@ def test_a_finished_run_is_reused_only_for_the_same_request(tmp_path):
     assert finished_run(tmp_path, "nerf", "preview", {"max_seconds": 5}, 0) is None
     (tmp_path / "report.json").write_text(json.dumps({**report, "status": "running"}))  # killed mid-run: rerun
     assert finished_run(tmp_path, "gaussians", "preview", {"max_seconds": 5}, 0) is None
+
+
+def test_a_run_made_by_other_engine_code_runs_again_but_still_charts(tmp_path, monkeypatch):
+    from worker.bench import common
+
+    engine = tmp_path / "engine"
+    engine.mkdir()
+    (engine / "kernel.cpp").write_text("int step() { return 1; }")
+    monkeypatch.setattr(common, "_ENGINE_SOURCES", {"gaussians": (str(engine),)})
+    before = common.engine_fingerprint("gaussians")
+    assert common.engine_fingerprint("gaussians") == before
+    run_dir = tmp_path / "run"
+    (run_dir / "eval").mkdir(parents=True)
+    (run_dir / "report.json").write_text(json.dumps(
+        {"status": "succeeded", "method": "gaussians", "preset": "preview", "options": {}, "seed": 0,
+         "engine": {"source_sha": before, "commit": "abc1234"}}))
+    (run_dir / "eval" / "metrics.json").write_text(json.dumps({"psnr": 25.0}))
+
+    class WouldRun(Exception):
+        pass
+
+    def make_input():
+        raise WouldRun
+
+    assert common.run_or_reuse(True, make_input, run_dir, "gaussians", "preview", {})["metrics"]["psnr"] == 25.0
+    (engine / "kernel.cpp").write_text("int step() { return 2; }")  # a kernel changed, no config field did
+    assert common.engine_fingerprint("gaussians") != before
+    with pytest.raises(WouldRun):
+        common.run_or_reuse(True, make_input, run_dir, "gaussians", "preview", {})
+    kept = common.run_or_reuse(True, make_input, run_dir, "gaussians", "preview", {}, keep_stale=True)
+    charted = common.run_or_reuse(False, make_input, run_dir, "gaussians", "preview", {})
+    assert kept["reused"] and charted["reused"]
+    assert common.row_from(charted, suite="s")["engine"] == "abc1234"
+    # a run from before fingerprints were recorded was made by unknown code: it runs again too
+    (run_dir / "report.json").write_text(json.dumps(
+        {"status": "succeeded", "method": "gaussians", "preset": "preview", "options": {}, "seed": 0}))
+    with pytest.raises(WouldRun):
+        common.run_or_reuse(True, make_input, run_dir, "gaussians", "preview", {})
 
 
 def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path):

@@ -4,6 +4,7 @@ the rows every suite writes (CSV column names are the contract of issue 8)."""
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -102,6 +103,38 @@ def quick_lego(work: Path, n_train: int = 30, n_test: int = 6) -> Path:
     return work
 
 
+# the engine code a method's result depends on (worker/ relative): its own package and the stages before it
+_ENGINE_SOURCES = {"gaussians": ("gaussians",), "nerf": ("nerf",)}
+_ENGINE_SHARED = ("ingest", "sfm", "pipeline.py", "scene.py", "evaluate.py", "pointcloud.py", "mesh.py", "datasets.py")
+_SOURCE_EXT = {".py", ".cpp", ".cc", ".h", ".hpp", ".cu", ".cuh"}
+
+
+def engine_fingerprint(method: str) -> str:
+    """A hash of the engine source a method's result depends on: a run made by other code is another run,
+    whatever its config says (a kernel or a rule changed without a config field)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for name in (*_ENGINE_SOURCES.get(method, ()), *_ENGINE_SHARED):
+        p = root / name
+        files = sorted(f for f in p.rglob("*") if f.suffix in _SOURCE_EXT) if p.is_dir() else [p]
+        for f in files:
+            if f.is_file() and "__pycache__" not in f.parts:
+                rel = f"{name}/{f.relative_to(p)}" if p.is_dir() else name
+                h.update(rel.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parents[2],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None
+
+
 def _child(kw: dict[str, Any], q) -> None:
     """Runs in a fresh process so peak RSS and threads belong to this run alone."""
     from worker.context import StageContext, free_cores, pick_device
@@ -165,9 +198,11 @@ def _same_config(have: dict, want: dict, method: str) -> bool:
     return all(have[k] == v if k in have else v == before.get(k) for k, v in want.items())
 
 
-def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, seed: int) -> dict | None:
+def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, seed: int,
+                 engine: str | None = None) -> dict | None:
     """A run already in out_dir with the same request (a suite resumes where it stopped; results are
-    committed, so a suite can be completed over several sessions). None when it must run."""
+    committed, so a suite can be completed over several sessions). None when it must run. engine: also
+    require the run to have been made by this engine code (engine_fingerprint); None accepts any."""
     report, metrics = _read(out_dir / "report.json"), _read(out_dir / "eval" / "metrics.json")
     if not report or report.get("status") not in ("succeeded", "failed"):
         return None
@@ -183,17 +218,22 @@ def finished_run(out_dir: Path, method: str, preset: str, options: dict | None, 
         have = metrics.get("config")
     if want is not None and have is not None and not _same_config(have, want, method):
         return None
+    if engine is not None and (report.get("engine") or {}).get("source_sha") != engine:
+        return None
     return {"report": report, "metrics": metrics or {}, "wall_seconds": report.get("wall_seconds"), "reused": True}
 
 
 def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, options: dict | None = None,
                     eval_split: str = "auto", seed: int = 0, timeout: float = 7200, sfm_cache: Path | None = None,
-                    reuse: bool = True) -> dict[str, Any]:
+                    reuse: bool = True, keep_stale: bool = False) -> dict[str, Any]:
     """One reconstruction in its own process. Returns its report.json and eval/metrics.json merged.
 
-    reuse: return a finished run of the same request found in out_dir instead of running it again.
+    reuse: return a finished run of the same request found in out_dir instead of running it again, if the
+    same engine code made it (keep_stale: whatever code made it).
     sfm_cache: a folder shared by the runs of one dataset, so every preset trains on the same cameras."""
-    if reuse and (done := finished_run(Path(out_dir), method, preset, options, seed)):
+    engine = engine_fingerprint(method)
+    if reuse and (done := finished_run(Path(out_dir), method, preset, options, seed,
+                                       None if keep_stale else engine)):
         return done
     if Path(out_dir).exists():  # an unfinished or different run: start clean, never resume its checkpoint
         import shutil
@@ -220,18 +260,22 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
         report["wall_seconds"] = wall
         report["request_config"] = req
         report["machine"] = _SCORE
+        report["engine"] = {"source_sha": engine, "commit": _git_commit()}
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
 
 
 def run_or_reuse(run: bool, make_input: Callable[[], tuple[Path, str]], out_dir: Path, method: str, preset: str,
-                 options: dict, seed: int = 0, sfm_cache: Path | None = None) -> dict[str, Any] | None:
-    """A suite's one case. run: run it unless a finished run of the same request is in out_dir (make_input
-    is called only then, giving the input folder and eval split). Otherwise only a finished run, or None."""
+                 options: dict, seed: int = 0, sfm_cache: Path | None = None,
+                 keep_stale: bool = False) -> dict[str, Any] | None:
+    """A suite's one case. run: run it unless a finished run of the same request, made by this engine code
+    (or by any, with keep_stale), is in out_dir (make_input is called only then, giving the input folder and
+    eval split). Otherwise only a finished run, by whatever code, or None: charts show every finished run."""
     if not run:
         return finished_run(out_dir, method, preset, options, seed)
-    if done := finished_run(out_dir, method, preset, options, seed):
+    if done := finished_run(out_dir, method, preset, options, seed,
+                            None if keep_stale else engine_fingerprint(method)):
         return done
     inp, split = make_input()
     return run_reconstruct(inp, out_dir, method, preset, options, split, seed=seed, sfm_cache=sfm_cache,
@@ -261,7 +305,8 @@ def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
             "peak_rss_bytes": m.get("peak_rss_bytes") or rep.get("peak_rss_bytes"), "model_bytes": m.get("model_bytes"),
             "primitives": m.get("n_gaussians") or m.get("n_params"), "stopped_because": m.get("stopped_because"),
             "wall_seconds": run["wall_seconds"], "curve": m.get("curve", []),
-            "warnings": [w.get("code") for w in rep.get("warnings", [])], "reused": bool(run.get("reused")), "fallback": fallback_of(rep)}
+            "warnings": [w.get("code") for w in rep.get("warnings", [])], "reused": bool(run.get("reused")), "fallback": fallback_of(rep),
+            "engine": (rep.get("engine") or {}).get("commit")}
 
 
 def pick(values: tuple[str, ...] | list[str], only: str | None) -> list[str]:

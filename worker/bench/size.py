@@ -24,7 +24,7 @@ QUICK_OPTIONS = {"max_seconds": 6, "downscale": 8}
 
 
 def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
-                   methods: str | None = None, charts_only: bool = False) -> dict[str, Any]:
+                   methods: str | None = None, charts_only: bool = False, keep_stale: bool = False) -> dict[str, Any]:
     """Runs the selected (dataset, method) budgets that have no finished run under out/runs, then charts every
     finished one. The auto runs are named as the speed-accuracy suite names them: with the same --out, the
     two suites share them."""
@@ -45,7 +45,7 @@ def run_size_bench(out: Path, quick: bool = False, datasets: str | None = None,
 
             for name, preset, opts, cond in runs:
                 run = run_or_reuse(chosen, make_input, out / "runs" / name, method, preset, opts,
-                                   sfm_cache=out / "sfm-cache")
+                                   sfm_cache=out / "sfm-cache", keep_stale=keep_stale)
                 if run is None:
                     continue
                 rows.append(row_from(run, suite="size", dataset=ds, method=method, preset=preset, condition=cond,

@@ -40,7 +40,7 @@ def cases(quick: bool) -> list[dict[str, Any]]:
 
 def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | None = None,
                              methods: str | None = None, presets: str | None = None,
-                             charts_only: bool = False) -> dict[str, Any]:
+                             charts_only: bool = False, keep_stale: bool = False) -> dict[str, Any]:
     """Runs the cases the filters select (comma lists; all by default) that have no finished run in out/runs,
     then writes the CSV, JSON and charts of every finished run there: a full grid can be completed in parts.
     charts_only: run nothing, redraw from the finished runs."""
@@ -58,7 +58,7 @@ def run_speed_accuracy_bench(out: Path, quick: bool = False, datasets: str | Non
             return (quick_lego(out / "quick-lego") if quick else root / rel), split
 
         run = run_or_reuse(chosen, make_input, run_dir, case["method"], case["preset"], opts,
-                           sfm_cache=out / "sfm-cache")
+                           sfm_cache=out / "sfm-cache", keep_stale=keep_stale)
         if run is None:
             continue
         rows.append(row_from(run, suite="speed-accuracy", dataset=case["dataset"], method=case["method"],

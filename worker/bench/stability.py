@@ -88,7 +88,7 @@ def make_input(cond: dict[str, Any], work: Path, quick: bool, rng: np.random.Gen
 
 
 def run_stability_bench(out: Path, quick: bool = False, methods: str | None = None,
-                        charts_only: bool = False) -> dict[str, Any]:
+                        charts_only: bool = False, keep_stale: bool = False) -> dict[str, Any]:
     """Runs the selected methods' conditions that have no finished run under out/runs (so the suite can be
     completed in parts), then summarises every finished run there."""
     chosen = pick(("gaussians", "nerf"), methods) if methods else (["gaussians"] if quick else ["gaussians", "nerf"])
@@ -103,7 +103,7 @@ def run_stability_bench(out: Path, quick: bool = False, methods: str | None = No
                 return make_input(cond, out / "inputs" / tag, quick, np.random.default_rng(1000 + i))
 
             run = run_or_reuse(method in chosen and not charts_only, inputs, out / "runs" / tag, method, "preview",
-                               opts, seed=seed, sfm_cache=out / "sfm-cache")
+                               opts, seed=seed, sfm_cache=out / "sfm-cache", keep_stale=keep_stale)
             if run is None:
                 continue
             rows.append(row_from(run, suite="stability", dataset="nerf_synthetic_lego" if "images" not in cond
