@@ -231,7 +231,8 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
     reuse: return a finished run of the same request found in out_dir instead of running it again, if the
     same engine code made it (keep_stale: whatever code made it).
     sfm_cache: a folder shared by the runs of one dataset, so every preset trains on the same cameras."""
-    engine = engine_fingerprint(method)
+    engine = engine_fingerprint(method)  # the code as the run starts (it may be edited or committed during it)
+    commit = _git_commit()
     if reuse and (done := finished_run(Path(out_dir), method, preset, options, seed,
                                        None if keep_stale else engine)):
         return done
@@ -260,7 +261,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
         report["wall_seconds"] = wall
         report["request_config"] = req
         report["machine"] = _SCORE
-        report["engine"] = {"source_sha": engine, "commit": _git_commit()}
+        report["engine"] = {"source_sha": engine, "commit": commit}
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
