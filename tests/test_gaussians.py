@@ -149,6 +149,21 @@ def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
     assert float(full.std()) > 0.05  # the view is not empty
 
 
+def test_a_build_killed_part_way_does_not_hang_the_next_load(ext):
+    """torch's build lock is deleted only by the process that made it: a job killed while the kernels compiled
+    used to leave every later load waiting forever. A load now clears a lock that no live build holds."""
+    import subprocess
+
+    from worker.gaussians import _ext
+
+    _, build, _ = _ext.build_spec()
+    (build / "lock").touch()  # what a build killed part-way leaves
+    r = subprocess.run([sys.executable, "-c", "from worker.gaussians import _ext; _ext.load()"], timeout=600,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert not (build / "lock").exists()
+
+
 def test_adam_kernel_matches_reference(ext):
     g = torch.Generator().manual_seed(0)
     p0 = torch.randn(1000, generator=g)
@@ -352,9 +367,9 @@ class _CancelAfter(StageContext):
             raise Canceled()
 
 
-def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
+def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext, crop):
     scene = _tiny_lego(datasets, n_train=6, n_test=2)
-    opts = {**FAST, "max_steps": 60, "eval_points": 2}
+    opts = {**FAST, "max_steps": 60, "eval_points": 2, **crop}
     ref = tmp_path / "ref"
     train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
     run = tmp_path / "run"

@@ -15,6 +15,8 @@ import threading
 from pathlib import Path
 from types import ModuleType
 
+from worker.native import build_extension
+
 CSRC = Path(__file__).with_name("csrc")
 SOURCES = [CSRC / "raster.cpp", CSRC / "project.cpp", CSRC / "loss.cpp"]
 _lock = threading.Lock()
@@ -58,6 +60,21 @@ def cache_root() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "photofield" / "torch_ext"
 
 
+def build_spec() -> tuple[str, Path, list[str]]:
+    """The extension's module name, build folder and compiler flags on this machine."""
+    import torch
+
+    cflags = ["-O3", *_march_flags(), "-fopenmp", "-ffp-contract=fast", "-fno-math-errno", "-std=c++17"]
+    h = hashlib.sha256()
+    for s in SOURCES:
+        h.update(s.read_bytes())
+    h.update(" ".join(cflags).encode())
+    h.update(torch.__version__.encode())
+    h.update(_cpu_flags().encode())
+    digest = h.hexdigest()[:16]
+    return f"photofield_gs_{digest}", cache_root() / digest, cflags
+
+
 def load(verbose: bool = False) -> ModuleType:
     """The compiled extension (builds it on first use; later calls load the cached build)."""
     global _module
@@ -66,26 +83,7 @@ def load(verbose: bool = False) -> ModuleType:
     with _lock:
         if _module is not None:
             return _module
-        import torch
-        from torch.utils import cpp_extension
-
-        march = _march_flags()
-        cflags = ["-O3", *march, "-fopenmp", "-ffp-contract=fast", "-fno-math-errno", "-std=c++17"]
-        h = hashlib.sha256()
-        for s in SOURCES:
-            h.update(s.read_bytes())
-        h.update(" ".join(cflags).encode())
-        h.update(torch.__version__.encode())
-        h.update(_cpu_flags().encode())
-        digest = h.hexdigest()[:16]
-        build = cache_root() / digest
-        build.mkdir(parents=True, exist_ok=True)
-        _module = cpp_extension.load(
-            name=f"photofield_gs_{digest}",
-            sources=[str(s) for s in SOURCES],
-            extra_cflags=cflags,
-            extra_ldflags=["-fopenmp"],
-            build_directory=str(build),
-            verbose=verbose,
-        )
+        name, build, cflags = build_spec()
+        _module = build_extension(name, SOURCES, build, extra_cflags=cflags, extra_ldflags=["-fopenmp"],
+                                  verbose=verbose)
         return _module

@@ -37,15 +37,14 @@ def native(required: bool = False):
             return None
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from torch.utils.cpp_extension import load
+            from worker.native import build_extension
 
             digest = hashlib.sha256(_SRC.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
             build = Path(os.environ.get("PHOTOFIELD_CACHE", Path.home() / ".cache" / "photofield"))
             build = build / "torch_ext" / f"nerf_cpu_{digest}"
-            build.mkdir(parents=True, exist_ok=True)
-            _EXT = load(name=f"photofield_nerf_cpu_{digest}", sources=[str(_SRC)], build_directory=str(build),
-                        extra_cflags=["-O3", "-fopenmp", "-mavx2", "-mfma", "-DNDEBUG"],
-                        extra_ldflags=["-fopenmp"], verbose=False)
+            _EXT = build_extension(f"photofield_nerf_cpu_{digest}", [_SRC], build,
+                                   extra_cflags=["-O3", "-fopenmp", "-mavx2", "-mfma", "-DNDEBUG"],
+                                   extra_ldflags=["-fopenmp"], verbose=False)
         except Exception as e:  # no compiler: fall back to torch
             _FAILED = repr(e)
             if required:
