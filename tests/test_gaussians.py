@@ -164,6 +164,37 @@ def test_a_build_killed_part_way_does_not_hang_the_next_load(ext):
     assert not (build / "lock").exists()
 
 
+def test_a_pose_correction_moves_the_world_as_it_would_move_the_camera(ext):
+    """Rendering the gaussians moved by a view's correction through its pose is rendering the gaussians
+    through the corrected pose C·w2c, and the image's gradient reaches the correction."""
+    import cv2
+
+    from worker.gaussians.poses import PoseRefiner, so3_exp
+
+    w = torch.tensor([0.02, -0.03, 0.015], dtype=torch.float64)
+    assert torch.allclose(so3_exp(w), torch.from_numpy(cv2.Rodrigues(w.numpy())[0]), atol=1e-12)
+    cam = _cam(60, 48)
+    p = _params(150, 5)
+    pr = PoseRefiner(3, 1e-3, 1e-3)
+    pr.delta[1] = torch.tensor([0.02, -0.03, 0.015, 0.05, -0.02, 0.03], dtype=torch.float64)
+    C = torch.eye(4, dtype=torch.float64)
+    C[:3, :3], C[:3, 3] = so3_exp(pr.delta[1, :3]), pr.delta[1, 3:]
+    moved = B.CamT((C @ cam.viewmat.double()).float(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+    bg = torch.tensor([0.1, 0.2, 0.3])
+    want, _ = B.render(p, moved, "cpu", bg, 0)
+    rp, d = pr.moved(1, p, cam.viewmat)
+    got, _ = B.render(rp, cam, "cpu", bg, 0)
+    assert float((got.detach() - want).abs().max()) < 1e-3 and float((want - bg).abs().max()) > 0.1, "empty view"
+    same, _ = B.render(pr.moved(0, p, cam.viewmat, grad=False)[0], cam, "cpu", bg, 0)  # view 0: no correction
+    assert float((same - B.render(p, cam, "cpu", bg, 0)[0]).abs().max()) < 1e-5
+    (got - want.detach() * 0.9).square().sum().backward()
+    assert d.grad is not None and float(d.grad.abs().min()) > 0
+    before = pr.delta[1].clone()
+    pr.step(1, d.grad, 1.0)
+    assert torch.allclose((before - pr.delta[1]).abs(), pr.lr)  # Adam's first step: lr along the gradient sign
+    assert pr.summary(1.0)["views"] == 1 and pr.delta[0].abs().sum() == 0
+
+
 def test_adam_kernel_matches_reference(ext):
     g = torch.Generator().manual_seed(0)
     p0 = torch.randn(1000, generator=g)
@@ -367,9 +398,9 @@ class _CancelAfter(StageContext):
             raise Canceled()
 
 
-def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext, crop):
+def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
     scene = _tiny_lego(datasets, n_train=6, n_test=2)
-    opts = {**FAST, "max_steps": 60, "eval_points": 2, **crop}
+    opts = {**FAST, "max_steps": 60, "eval_points": 2}
     ref = tmp_path / "ref"
     train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
     run = tmp_path / "run"
