@@ -166,33 +166,49 @@ def test_a_build_killed_part_way_does_not_hang_the_next_load(ext):
 
 def test_a_pose_correction_moves_the_world_as_it_would_move_the_camera(ext):
     """Rendering the gaussians moved by a view's correction through its pose is rendering the gaussians
-    through the corrected pose C·w2c, and the image's gradient reaches the correction."""
+    through the corrected pose C·w2c, the image's gradient reaches the correction, and a correction that
+    every view shares (the whole scene moved: a drift the held-out views would see) is taken out."""
     import cv2
 
     from worker.gaussians.poses import PoseRefiner, so3_exp
 
     w = torch.tensor([0.02, -0.03, 0.015], dtype=torch.float64)
     assert torch.allclose(so3_exp(w), torch.from_numpy(cv2.Rodrigues(w.numpy())[0]), atol=1e-12)
-    cam = _cam(60, 48)
+    cams = [_cam(60, 48, ang) for ang in (0.3, 0.9, 1.7, 2.4)]
+    for k, c in enumerate(cams):  # four centres, not all on one line
+        c.viewmat[:3, 3] = torch.tensor([0.2 * k, -0.1 * k * k, 3.0])
+    c2ws = [torch.linalg.inv(c.viewmat.double()).numpy() for c in cams]
     p = _params(150, 5)
-    pr = PoseRefiner(3, 1e-3, 1e-3)
+    pr = PoseRefiner(c2ws, 1e-3, 1e-3)
     pr.delta[1] = torch.tensor([0.02, -0.03, 0.015, 0.05, -0.02, 0.03], dtype=torch.float64)
     C = torch.eye(4, dtype=torch.float64)
     C[:3, :3], C[:3, 3] = so3_exp(pr.delta[1, :3]), pr.delta[1, 3:]
+    cam = cams[1]
     moved = B.CamT((C @ cam.viewmat.double()).float(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
     bg = torch.tensor([0.1, 0.2, 0.3])
     want, _ = B.render(p, moved, "cpu", bg, 0)
-    rp, d = pr.moved(1, p, cam.viewmat)
+    rp, d = pr.moved(1, p)
     got, _ = B.render(rp, cam, "cpu", bg, 0)
     assert float((got.detach() - want).abs().max()) < 1e-3 and float((want - bg).abs().max()) > 0.1, "empty view"
-    same, _ = B.render(pr.moved(0, p, cam.viewmat, grad=False)[0], cam, "cpu", bg, 0)  # view 0: no correction
-    assert float((same - B.render(p, cam, "cpu", bg, 0)[0]).abs().max()) < 1e-5
+    same, _ = B.render(pr.moved(0, p, grad=False)[0], cams[0], "cpu", bg, 0)  # view 0: no correction
+    assert float((same - B.render(p, cams[0], "cpu", bg, 0)[0]).abs().max()) < 1e-5
     (got - want.detach() * 0.9).square().sum().backward()
     assert d.grad is not None and float(d.grad.abs().min()) > 0
     before = pr.delta[1].clone()
     pr.step(1, d.grad, 1.0)
-    assert torch.allclose((before - pr.delta[1]).abs(), pr.lr)  # Adam's first step: lr along the gradient sign
-    assert pr.summary(1.0)["views"] == 1 and pr.delta[0].abs().sum() == 0
+    assert float((pr.delta[1] - before).abs().max()) > 0 and pr.summary(1.0)["views"] == 1
+    # the whole scene rotated by wg, shifted by tg and scaled by s, as each view's correction: all taken out
+    wg, tg, s = torch.tensor([0.01, -0.02, 0.005]), torch.tensor([0.03, 0.01, -0.02]), 0.004
+    for k in range(len(cams)):
+        R, o = pr.R[k], pr.o[k]
+        pr.delta[k, :3] = R.T @ wg.double()
+        pr.delta[k, 3:] = R.T @ (tg.double() + torch.cross(wg.double(), o, dim=0) + s * o)
+    own = pr.delta.clone()
+    own[2] += torch.tensor([0.01, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=torch.float64)  # and one view's own error
+    pr.delta = own.clone()
+    pr.remove_common()
+    others = [k for k in range(len(cams)) if k != 2]
+    assert float(pr.delta[others].abs().max()) < 4e-3 and float(pr.delta[2, 0]) > 6e-3
 
 
 def test_adam_kernel_matches_reference(ext):
@@ -400,7 +416,7 @@ class _CancelAfter(StageContext):
 
 def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
     scene = _tiny_lego(datasets, n_train=6, n_test=2)
-    opts = {**FAST, "max_steps": 60, "eval_points": 2}
+    opts = {**FAST, "max_steps": 60, "eval_points": 2, "pose_refine": "on"}  # the poses resume too
     ref = tmp_path / "ref"
     train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
     run = tmp_path / "run"
@@ -699,6 +715,40 @@ def test_known_poses_start_from_triangulated_points(tmp_path, datasets):
                   StageContext(out_dir=tmp_path, threads=2))
     assert rnd.init == {"from": "random", "points": 800}
     assert not (tmp_path / "rnd" / "points").exists()
+
+
+def test_known_poses_are_refined_where_their_triangulated_points_show_them_off(tmp_path, datasets):
+    """pose_refine="auto": exact poses triangulate to well under a pixel and are left alone; the same views
+    with 2° of rotation noise reproject worse, and their poses are refined with the scene. The held-out
+    views keep their poses."""
+    from dataclasses import replace
+
+    import cv2
+
+    from worker.gaussians.trainer import Trainer
+
+    exact = _tiny_lego(datasets, n_train=20, n_test=1, factor=0.25)
+    rng = np.random.default_rng(3)
+
+    def rotated(c):  # 2° about a random axis through the camera's centre
+        m = np.asarray(c.c2w, np.float64)
+        axis = rng.normal(size=3)
+        m[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(2.0))[0] @ m[:3, :3]
+        return replace(c, c2w=m.tolist())
+
+    noisy = replace(exact, cameras=[rotated(c) if c.split == "train" else c for c in exact.cameras])
+    ctx = StageContext(out_dir=tmp_path, threads=2)
+    a = Trainer(exact, tmp_path / "exact", make_config("preview"), ctx)
+    b = Trainer(noisy, tmp_path / "noisy", make_config("preview"), ctx)
+    assert a.pose_reproj_px < 1.0 < b.pose_reproj_px  # b's too few to start from: still evidence
+    assert not a.refine_poses and b.refine_poses
+    assert Trainer(exact, tmp_path / "on", make_config("preview", {"pose_refine": "on"}), ctx).refine_poses
+    m = train(noisy, tmp_path / "run", "preview", {**FAST, "max_steps": 40, "eval_points": 1}, ctx)
+    pr = m["pose_refine"]
+    assert pr["refined"] and pr["views"] == len(noisy.train) and 0 < pr["mean_deg"] < 5
+    assert m["pose_refine"]["reproj_px"] > 1.0  # its own triangulation (multi-threaded matching varies a little)
+    doc = json.loads((tmp_path / "run" / "exports" / "cameras_refined.json").read_text())
+    assert [c["name"] for c in doc["cameras"] if c["split"] == "train"] == [c.name for c in noisy.train]
 
 
 def test_auto_reads_validation_views_held_out_of_training_not_the_test_views(tmp_path, datasets):

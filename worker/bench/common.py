@@ -290,12 +290,19 @@ def _read(p: Path) -> dict | None:
         return None
 
 
-def fallback_of(report: dict[str, Any]) -> str | None:
-    """Which fallback ran, if any: SfM's second mapper after the first one placed too few images."""
+def fallback_of(report: dict[str, Any], metrics: dict[str, Any] | None = None) -> str | None:
+    """Which fallbacks ran, if any: SfM's second mapper after the first one placed too few images; the
+    gaussians' pose refinement where the known poses' triangulated points showed them off."""
+    out = []
     attempts = (report.get("sfm") or {}).get("mapping") or []
     if len(attempts) > 1:
-        return f"sfm mapper {attempts[0]['mapper']} -> {attempts[-1]['mapper']} (kept {report['sfm'].get('mapper')})"
-    return None
+        out.append(f"sfm mapper {attempts[0]['mapper']} -> {attempts[-1]['mapper']} "
+                   f"(kept {report['sfm'].get('mapper')})")
+    pr = (metrics or {}).get("pose_refine") or {}
+    if pr.get("refined") and pr.get("mode") == "auto":
+        out.append(f"pose refinement (points reprojected {pr['reproj_px']:.2f} px; views moved "
+                   f"{pr.get('mean_deg', 0):.2f} deg on average)")
+    return "; ".join(out) or None
 
 
 def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
@@ -306,7 +313,7 @@ def row_from(run: dict[str, Any], **fields: Any) -> dict[str, Any]:
             "peak_rss_bytes": m.get("peak_rss_bytes") or rep.get("peak_rss_bytes"), "model_bytes": m.get("model_bytes"),
             "primitives": m.get("n_gaussians") or m.get("n_params"), "stopped_because": m.get("stopped_because"),
             "wall_seconds": run["wall_seconds"], "curve": m.get("curve", []),
-            "warnings": [w.get("code") for w in rep.get("warnings", [])], "reused": bool(run.get("reused")), "fallback": fallback_of(rep),
+            "warnings": [w.get("code") for w in rep.get("warnings", [])], "reused": bool(run.get("reused")), "fallback": fallback_of(rep, m),
             "engine": (rep.get("engine") or {}).get("commit")}
 
 

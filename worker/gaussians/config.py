@@ -70,6 +70,15 @@ class GaussiansConfig:
     resolution: int = 0
     max_side: int = 1600
     res_schedule: tuple[tuple[float, float], ...] = ((0.0, 0.25), (0.08, 0.5), (0.25, 1.0))
+    # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
+    # learned with the scene. "auto" refines known poses (not those our own SfM has just bundle-adjusted, nor a
+    # COLMAP model's) when the points triangulated from them reproject worse than pose_refine_px on average:
+    # exact poses give 0.60 px (lego) and 0.67 px (fox), lego with 1° of rotation noise 1.74 px. Refining exact
+    # poses costs a little (a common drift is removed, each view's own jitter is not) | "on" | "off"
+    pose_refine: str = "auto"
+    pose_refine_px: float = 1.0
+    pose_lr: float = 2e-3  # radians per update of a view (translation: × scene extent), decayed ×0.1 over the budget
+    pose_from_frac: float = 0.0  # the schedule's fraction where refinement starts (an early model is fog)
     # optimisation
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0
@@ -167,6 +176,9 @@ OPTIONS: list[dict[str, Any]] = [
     {"name": "resolution", "type": "int", "default": 0, "min": 0, "max": 8192, "choices": None,
      "help": "Longest image side in pixels for training and evaluation (0 = the input resolution, capped at "
              "1600 px)."},
+    {"name": "pose_refine", "type": "choice", "default": "auto", "choices": ["auto", "on", "off"], "min": None,
+     "max": None, "help": "Refine each training view's camera pose with the scene (auto: known poses that the "
+                          "points triangulated from them show to be off by more than a pixel)."},
     {"name": "checkpoint_seconds", "type": "float", "default": None, "min": 1, "max": 3600, "choices": None,
      "help": "Seconds between checkpoints (a job resumes from the last one after a crash)."},
     {"name": "export_mesh", "type": "bool", "default": True, "min": None, "max": None, "choices": None,
@@ -212,6 +224,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
         raise ValueError("judge_res must be full or train")
     if cfg.eval_from not in ("test", "train"):
         raise ValueError("eval_from must be test or train")
+    if cfg.pose_refine not in ("auto", "on", "off"):
+        raise ValueError("pose_refine must be auto, on or off")
     if cfg.init_points not in ("triangulate", "random"):
         raise ValueError("init_points must be triangulate or random")
     return cfg

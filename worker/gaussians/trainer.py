@@ -23,6 +23,7 @@ from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
 from worker.gaussians.backends import CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
+from worker.gaussians.poses import PoseRefiner
 from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
@@ -332,6 +333,12 @@ class Trainer:
         self.sh_cap: int | None = None  # SH degree kept after pruning
         self.sh_pruning: dict[str, Any] | None = None
         self.compaction: dict[str, Any] | None = None
+        # auto: known poses whose triangulated points show them off. The points are evidence even where too
+        # few were found to start from (poses off by 2° triangulate fewer); none at all: no evidence, no refining
+        tri = self.init if "mean_reproj_error" in self.init else (self.init.get("triangulation") or {})
+        self.pose_reproj_px = tri.get("mean_reproj_error") if (tri.get("points") or 0) >= 50 else None
+        self.refine_poses = cfg.pose_refine == "on" or (cfg.pose_refine == "auto" and self.pose_reproj_px is not None
+                                                          and self.pose_reproj_px > cfg.pose_refine_px)
 
     def _init_points(self) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict[str, Any]]:
         """Where the gaussians start (reported as metrics["init"]). Known poses without points: triangulated
@@ -416,6 +423,8 @@ class Trainer:
         self.resets_done = 0
         self.cpu_seconds = 0.0
         self.resumed_from: int | None = None
+        self.poses = PoseRefiner([c.c2w for c in self.scene.train], cfg.pose_lr, cfg.pose_lr * self.extent) \
+            if self.refine_poses else None
 
     @property
     def n(self) -> int:
@@ -434,7 +443,7 @@ class Trainer:
                 "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
                 "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "compaction": self.compaction,
-                "sh_pruning": self.sh_pruning,
+                "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
                 "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
@@ -457,6 +466,12 @@ class Trainer:
         self.compaction = st.get("compaction")
         self.sh_pruning = st.get("sh_pruning")
         self.resumed_from = self.step
+        self.poses = None
+        if self.refine_poses:
+            self.poses = PoseRefiner([c.c2w for c in self.scene.train], self.cfg.pose_lr,
+                                     self.cfg.pose_lr * self.extent)
+            if st.get("poses"):
+                self.poses.load_state_dict(st["poses"])
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
@@ -726,13 +741,14 @@ class Trainer:
         image linearly (image = Σ weight × colour), so one backward pass per view gives every weight."""
         cams, _ = self.views.level(scale)
         k = min(len(cams), max(1, self.cfg.compact_views))
-        picks = [cams[i * len(cams) // k] for i in range(k)]
+        picks = [i * len(cams) // k for i in range(k)]
         p = {key: v.detach() for key, v in self.params.items()}
         sh0 = torch.zeros_like(p["sh0"]).requires_grad_(True)  # colour 0.5 everywhere: no clamp is active
         acc = torch.zeros(self.n)
-        for cam in picks:
-            img, _ = render({**p, "sh0": sh0}, CamT.from_camera(cam, self.dev), self.backend,
-                            torch.zeros(3, device=self.dev), 0)
+        for i in picks:
+            camt = CamT.from_camera(cams[i], self.dev)
+            pv = self.poses.moved(i, p, grad=False)[0] if self.poses is not None else p
+            img, _ = render({**pv, "sh0": sh0}, camt, self.backend, torch.zeros(3, device=self.dev), 0)
             img[..., 0].sum().backward()
             acc += sh0.grad[:, 0, 0].detach().cpu()
             sh0.grad = None
@@ -840,7 +856,8 @@ class Trainer:
             bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
             self.opt.lrs["means"] = self.lr_means(f)
         deg = self.sh_degree(f)
-        image, info = render(p, camt, self.backend, bg, deg, timer=tm)
+        rp, dpose = self.poses.moved(i, p, grad=f >= cfg.pose_from_frac) if self.poses is not None else (p, None)
+        image, info = render(rp, camt, self.backend, bg, deg, timer=tm)
         with tm("loss"):
             w = cfg.ssim_weight if f >= cfg.ssim_from_frac else 0.0
             loss = l1_ssim_loss(image, gt, w, self.backend)
@@ -872,6 +889,8 @@ class Trainer:
                 self.grad_cnt += vis.cpu()
         with tm("optimizer"):
             self.opt.step()
+            if dpose is not None:
+                self.poses.step(i, dpose.grad, 0.1 ** f)
         self.step += 1
         self.last_loss = float(loss.detach())
 
@@ -888,6 +907,14 @@ class Trainer:
             sizes = gexport.export_all(out, model_arrays(self.params), scene)
         except Exception as e:  # pragma: no cover
             raise PipelineError("EXPORT_FAILED", f"export failed: {e}") from e
+        train_cams = self.views.cams
+        if self.poses is not None:  # the refined poses: for the mesh, and as their own cameras document
+            from worker.pipeline import cameras_document
+
+            train_cams = [replace(c, c2w=self.poses.corrected_c2w(i).tolist()) for i, c in enumerate(train_cams)]
+            write_json(out / "exports" / "cameras_refined.json",
+                       cameras_document(replace(scene, cameras=train_cams + [c for c in scene.cameras
+                                                                             if c.split != "train"])))
         mesh_stats = None
         if cfg.export_mesh:
             from worker.gaussians.tsdf import TsdfConfig, export_tsdf_mesh
@@ -895,7 +922,7 @@ class Trainer:
             self.ctx.progress(1.0, "extracting mesh")
             try:
                 mesh_stats = export_tsdf_mesh(
-                    self.params, self.views.cams, np.asarray(scene.to_input), out / "exports",
+                    self.params, train_cams, np.asarray(scene.to_input), out / "exports",
                     TsdfConfig(resolution=cfg.mesh_resolution, views=cfg.mesh_views), self.backend, final_deg)
             except Exception as e:  # a mesh is a bonus: the splats are the result
                 self.ctx.warn(Warning_("EXPORT_FAILED", f"mesh extraction failed: {e!r}", severity="info"))
@@ -913,6 +940,9 @@ class Trainer:
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
             "init": self.init, "val_views": self.val_views,
             "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
+            "pose_refine": {"mode": cfg.pose_refine, "refined": self.poses is not None,
+                            "reproj_px": self.pose_reproj_px,
+                            **(self.poses.summary(self.extent) if self.poses is not None else {})},
             "model_bytes": sizes["splat.ply"], "splat_bytes": sizes["scene.splat"], "spz_bytes": sizes["scene.spz"],
             "peak_rss_bytes": _peak_rss(), "curve": self.curve, "stopped_because": self.stopped,
             "resolution": [test[0].width, test[0].height] if test else None, "background": self.bg_name,

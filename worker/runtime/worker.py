@@ -35,6 +35,8 @@ ARTIFACTS = {
     "sfm_report.json": ("sfm/report.json", "application/json", "report"),
     "sparse.zip": ("exports/sparse.zip", "application/zip", "model"),
     "cameras.json": ("exports/cameras.json", "application/json", "cameras"),
+    # the training views' poses as the trainer refined them (gaussians with pose_refine), same layout
+    "cameras_refined.json": ("exports/cameras_refined.json", "application/json", "cameras"),
     "points.ply": ("exports/points.ply", "application/octet-stream", "points"),
     "splat.ply": ("exports/splat.ply", "application/octet-stream", "splat"),
     "scene.splat": ("exports/scene.splat", "application/octet-stream", "splat"),
