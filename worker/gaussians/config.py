@@ -78,7 +78,6 @@ class GaussiansConfig:
     pose_refine: str = "auto"
     pose_refine_px: float = 1.0
     pose_lr: float = 2e-3  # radians per update of a view (translation: × scene extent), decayed ×0.1 over the budget
-    pose_from_frac: float = 0.0  # the schedule's fraction where refinement starts (an early model is fog)
     # optimisation
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0

@@ -42,6 +42,12 @@ def quat_left(a: torch.Tensor) -> torch.Tensor:
                         torch.stack([y, z, w, -x]), torch.stack([z, -y, x, w])])
 
 
+def _correction(d: torch.Tensor) -> torch.Tensor:
+    """The 4×4 camera-frame correction C of d [6] (axis-angle, translation), differentiable in d."""
+    bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=d.dtype)
+    return torch.cat([torch.cat([so3_exp(d[:3]), d[3:, None]], 1), bottom], 0)
+
+
 class PoseRefiner:
     """Corrections [n, 6] (rotation radians, translation in scene units) of n training views, each updated by
     Adam only at its own view's steps (a view's momentum does not move it while other views train).
@@ -53,9 +59,10 @@ class PoseRefiner:
     least-squares similarity) is taken out of every view's, so only what differs between views is learned."""
 
     def __init__(self, c2ws: list, lr_rot: float, lr_trans: float):
-        c2w = torch.as_tensor(np.asarray(c2ws, dtype=np.float64))
-        n = len(c2w)
-        self.R, self.o = c2w[:, :3, :3].clone(), c2w[:, :3, 3].clone()
+        self.c2w = torch.as_tensor(np.asarray(c2ws, dtype=np.float64)).clone()
+        self.w2c = torch.linalg.inv(self.c2w)
+        n = len(self.c2w)
+        self.R, self.o = self.c2w[:, :3, :3], self.c2w[:, :3, 3]
         self.delta = torch.zeros(n, 6, dtype=torch.float64)
         self.m = torch.zeros(n, 6, dtype=torch.float64)
         self.v = torch.zeros(n, 6, dtype=torch.float64)
@@ -68,13 +75,8 @@ class PoseRefiner:
         if not grad and not bool(self.delta[i].any()):
             return params, None
         d = self.delta[i].clone().requires_grad_(grad)
-        c2w = torch.eye(4, dtype=torch.float64)
-        c2w[:3, :3], c2w[:3, 3] = self.R[i], self.o[i]
-        w2c = torch.linalg.inv(c2w)
-        C = torch.eye(4, dtype=torch.float64)
-        C = torch.cat([torch.cat([so3_exp(d[:3]), d[3:, None]], 1), C[3:]], 0)
-        M = (c2w @ C @ w2c).to(params["means"].dtype).to(params["means"].device)
-        q = quat_of_axis_angle(c2w[:3, :3] @ d[:3]).to(params["quats"].dtype).to(params["quats"].device)
+        M = (self.c2w[i] @ _correction(d) @ self.w2c[i]).to(params["means"].dtype).to(params["means"].device)
+        q = quat_of_axis_angle(self.R[i] @ d[:3]).to(params["quats"].dtype).to(params["quats"].device)
         return {**params, "means": torch.addmm(M[:3, 3], params["means"], M[:3, :3].T),
                 "quats": params["quats"] @ quat_left(q).T}, (d if grad else None)
 
@@ -113,11 +115,7 @@ class PoseRefiner:
 
     def corrected_c2w(self, i: int) -> np.ndarray:
         """View i's refined camera-to-world pose (normalised frame): w2c' = C · w2c, so c2w' = c2w · C⁻¹."""
-        C = torch.eye(4, dtype=torch.float64)
-        C[:3, :3], C[:3, 3] = so3_exp(self.delta[i, :3]), self.delta[i, 3:]
-        c2w = torch.eye(4, dtype=torch.float64)
-        c2w[:3, :3], c2w[:3, 3] = self.R[i], self.o[i]
-        return (c2w @ torch.linalg.inv(C)).numpy()
+        return (self.c2w[i] @ torch.linalg.inv(_correction(self.delta[i]))).numpy()
 
     def summary(self, extent: float) -> dict[str, Any]:
         """How far the views were moved: rotation in degrees, translation as a fraction of the scene extent."""

@@ -423,7 +423,11 @@ class Trainer:
         self.resets_done = 0
         self.cpu_seconds = 0.0
         self.resumed_from: int | None = None
-        self.poses = PoseRefiner([c.c2w for c in self.scene.train], cfg.pose_lr, cfg.pose_lr * self.extent) \
+        self.poses = self._pose_refiner()
+
+    def _pose_refiner(self) -> PoseRefiner | None:
+        c = self.cfg
+        return PoseRefiner([cam.c2w for cam in self.scene.train], c.pose_lr, c.pose_lr * self.extent) \
             if self.refine_poses else None
 
     @property
@@ -466,12 +470,9 @@ class Trainer:
         self.compaction = st.get("compaction")
         self.sh_pruning = st.get("sh_pruning")
         self.resumed_from = self.step
-        self.poses = None
-        if self.refine_poses:
-            self.poses = PoseRefiner([c.c2w for c in self.scene.train], self.cfg.pose_lr,
-                                     self.cfg.pose_lr * self.extent)
-            if st.get("poses"):
-                self.poses.load_state_dict(st["poses"])
+        self.poses = self._pose_refiner()
+        if self.poses is not None and st.get("poses"):
+            self.poses.load_state_dict(st["poses"])
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
@@ -856,7 +857,7 @@ class Trainer:
             bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
             self.opt.lrs["means"] = self.lr_means(f)
         deg = self.sh_degree(f)
-        rp, dpose = self.poses.moved(i, p, grad=f >= cfg.pose_from_frac) if self.poses is not None else (p, None)
+        rp, dpose = self.poses.moved(i, p) if self.poses is not None else (p, None)
         image, info = render(rp, camt, self.backend, bg, deg, timer=tm)
         with tm("loss"):
             w = cfg.ssim_weight if f >= cfg.ssim_from_frac else 0.0
