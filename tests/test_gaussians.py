@@ -302,6 +302,35 @@ def test_short_train_improves_and_writes_outputs(trained):
     assert m["sizing"] == {"from": "max_gaussians", "budget": FAST["max_gaussians"]}
     assert m["growth"]["rule"] == "schedule" and m["growth"]["stopped"] == "schedule"
     assert m["profile_ms_per_step"]["raster_bwd_kernel"] > 0
+    assert m["view_fit"]["views"] == len(scene.train) and m["view_fit"]["outliers"] == []
+    assert not any(k == "warning" and d.get("code") == "OUTLIER_VIEWS" for k, d in events)
+
+
+def test_an_unrelated_photo_among_the_training_views_is_named_in_a_warning(tmp_path, datasets):
+    """A photo of another scene, posed 15° off a real view (as the stability suite mixes one in), cannot be fit
+    by the gaussians the other views agree on: the job succeeds and warns OUTLIER_VIEWS with its name."""
+    from dataclasses import replace
+
+    import cv2
+
+    lego = _tiny_lego(datasets)
+    c0 = lego.train[0]
+    other = sorted((datasets / "ngp_fox").rglob("*.jpg"))[0]
+    cv2.imwrite(str(tmp_path / "unrelated.png"),
+                cv2.resize(cv2.imread(str(other)), (c0.width, c0.height), interpolation=cv2.INTER_AREA))
+    m = np.asarray(c0.c2w, np.float64)
+    m[:3, :3] = cv2.Rodrigues(np.array([0.0, 1.0, 0.0]) * np.radians(15.0))[0] @ m[:3, :3]
+    odd = replace(c0, name="unrelated.png", image_path=str(tmp_path / "unrelated.png"), c2w=m.tolist())
+    scene = replace(lego, cameras=[*lego.train, odd, *lego.test])
+    warned = []
+    ctx = StageContext(out_dir=tmp_path, threads=2,
+                       on_event=lambda k, d: warned.append(d) if k == "warning" else None)
+    res = train(scene, tmp_path / "run", "preview", {**FAST, "max_steps": 200}, ctx)
+    fit = res["view_fit"]
+    assert [o["name"] for o in fit["outliers"]] == ["unrelated.png"] and fit["outliers"][0]["ratio"] > 3
+    w = [d for d in warned if d.get("code") == "OUTLIER_VIEWS"]
+    assert len(w) == 1 and w[0]["details"]["images"] == ["unrelated.png"]
+    assert res["psnr"] is not None
 
 
 def test_exports_parse_in_input_frame(trained):

@@ -9,9 +9,46 @@ holder dies, so whoever holds it knows that any torch lock file left in the fold
 from __future__ import annotations
 
 import fcntl
+import functools
+import os
+import subprocess
+import tempfile
 from pathlib import Path
 from types import ModuleType
 from typing import Any
+
+
+def cpu_flags() -> str:
+    """This CPU's feature flags (/proc/cpuinfo), "" where they cannot be read."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+@functools.lru_cache(maxsize=1)
+def march_flags() -> list[str]:
+    """-march=native when the compiler accepts it, else AVX2+FMA when the CPU has them, else the default: a
+    kernel built for instructions this CPU lacks dies of SIGILL, and the build folder is keyed by these flags
+    and the CPU's, so a build is never loaded on a machine it was not made for."""
+    cxx = os.environ.get("CXX", "c++")
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "t.cpp"
+        src.write_text("int main(){return 0;}\n")
+        for flags in (["-march=native"], ["-mavx2", "-mfma"]):
+            if flags[0] == "-mavx2" and not {"avx2", "fma"} <= set(cpu_flags().split()):
+                continue
+            try:
+                r = subprocess.run([cxx, *flags, str(src), "-o", str(Path(tmp) / "t")], capture_output=True,
+                                   timeout=60)
+            except (OSError, subprocess.TimeoutExpired):
+                continue
+            if r.returncode == 0:
+                return flags
+    return []
 
 
 def build_extension(name: str, sources: list[Path], build_dir: Path, **kwargs: Any) -> ModuleType:

@@ -424,6 +424,7 @@ class Trainer:
         self.cpu_seconds = 0.0
         self.resumed_from: int | None = None
         self.poses = self._pose_refiner()
+        self.view_loss: dict[int, tuple[float, float]] = {}
 
     def _pose_refiner(self) -> PoseRefiner | None:
         c = self.cfg
@@ -448,7 +449,7 @@ class Trainer:
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
                 "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "compaction": self.compaction,
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
-                "version": 1}
+                "view_loss": self.view_loss, "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -473,6 +474,7 @@ class Trainer:
         self.poses = self._pose_refiner()
         if self.poses is not None and st.get("poses"):
             self.poses.load_state_dict(st["poses"])
+        self.view_loss = dict(st.get("view_loss") or {})
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
@@ -894,6 +896,7 @@ class Trainer:
                 self.poses.step(i, dpose.grad, 0.1 ** f)
         self.step += 1
         self.last_loss = float(loss.detach())
+        self.view_loss[i] = (self.last_loss, scale)  # each view's latest loss: views the model cannot fit
 
     # -- final evaluation and exports
     def finish(self) -> dict[str, Any]:
@@ -956,12 +959,40 @@ class Trainer:
             metrics["mesh"] = mesh_stats
         if self.resumed_from is not None:
             metrics["resumed_from_step"] = self.resumed_from
+        metrics["view_fit"] = fit = view_fit(self.view_loss, [c.name for c in self.views.cams])
+        if fit["outliers"]:
+            names = [o["name"] for o in fit["outliers"]]
+            self.ctx.warn(Warning_(
+                "OUTLIER_VIEWS", f"{len(names)} training image(s) are reproduced far worse than the rest "
+                                 f"({', '.join(names[:5])}{', ...' if len(names) > 5 else ''}): they may show "
+                                 "something else, or their poses are off.",
+                hint="Remove photos that do not show the scene, or check their poses.",
+                details={"images": names, "loss": {o["name"]: o["loss"] for o in fit["outliers"]},
+                         "median_loss": fit["median_loss"]}))
         if ev["psnr"] is not None and ev["psnr"] < cfg.min_psnr:
             self.ctx.warn(Warning_("LOW_QUALITY", f"held-out PSNR {ev['psnr']:.2f} dB is under the preset's "
                                                   f"floor of {cfg.min_psnr} dB", details={"psnr": ev["psnr"]}))
         write_json(out / "eval" / "metrics.json", metrics)
         self.ctx.progress(1.0, "done", step=self.step, psnr=ev["psnr"], n_gaussians=self.n)
         return metrics
+
+
+def view_fit(view_loss: dict[int, tuple[float, float]], names: list[str], ratio: float = 3.0,
+             mads: float = 5.0) -> dict[str, Any]:
+    """Training views the model could not fit: each view's latest training loss against the others' (only
+    those last trained at the same, final resolution). An outlier is over `ratio` × the median loss and over
+    `mads` robust deviations above it. A photo of something else, or one whose pose is off, cannot be fit by
+    the gaussians every other view agrees on; a blurred view of the scene is fit nearly as well as the rest."""
+    if not view_loss:
+        return {"median_loss": None, "views": 0, "outliers": []}
+    final = max(sc for _, sc in view_loss.values())
+    same = {i: lo for i, (lo, sc) in view_loss.items() if sc == final}
+    vals = np.array(list(same.values()))
+    med = float(np.median(vals))
+    mad = float(np.median(np.abs(vals - med))) * 1.4826
+    out = [{"name": names[i], "loss": round(lo, 5), "ratio": round(lo / max(med, 1e-12), 2)}
+           for i, lo in sorted(same.items()) if len(vals) >= 5 and lo > ratio * med and lo > med + mads * mad]
+    return {"median_loss": round(med, 5), "views": len(same), "scale": final, "outliers": out}
 
 
 def train(scene: Scene, out_dir: Path, preset: str | None = "balanced", options: dict[str, Any] | None = None,

@@ -134,7 +134,9 @@ def ingest(input_path: Path, work_dir: Path, config: IngestConfig, ctx: StageCon
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     if not input_path.exists():
-        raise PipelineError("UPLOAD_INVALID", f"Input {input_path} does not exist.")
+        raise PipelineError("UPLOAD_INVALID", f"Input {input_path} does not exist.",
+                            hint="Check the path: give a folder of images, a zip of them, or a video file.",
+                            details={"path": str(input_path)})
     ctx.progress(0.0, "inspecting input")
 
     if config.poses is not None:

@@ -37,13 +37,15 @@ def native(required: bool = False):
             return None
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from worker.native import build_extension
+            from worker.native import build_extension, cpu_flags, march_flags
 
-            digest = hashlib.sha256(_SRC.read_bytes() + torch.__version__.encode()).hexdigest()[:16]
+            cflags = ["-O3", "-fopenmp", *march_flags(), "-DNDEBUG"]
+            digest = hashlib.sha256(_SRC.read_bytes() + torch.__version__.encode() + " ".join(cflags).encode()
+                                    + cpu_flags().encode()).hexdigest()[:16]
             build = Path(os.environ.get("PHOTOFIELD_CACHE", Path.home() / ".cache" / "photofield"))
             build = build / "torch_ext" / f"nerf_cpu_{digest}"
             _EXT = build_extension(f"photofield_nerf_cpu_{digest}", [_SRC], build,
-                                   extra_cflags=["-O3", "-fopenmp", "-mavx2", "-mfma", "-DNDEBUG"],
+                                   extra_cflags=cflags,
                                    extra_ldflags=["-fopenmp"], verbose=False)
         except Exception as e:  # no compiler: fall back to torch
             _FAILED = repr(e)
