@@ -209,13 +209,13 @@ def test_not_a_zip_or_video(tmp_path):
     assert e.value.code == "UPLOAD_INVALID"
 
 
-
 def test_a_missing_input_path_says_to_check_the_path(tmp_path):
     with pytest.raises(PipelineError) as e:
         ingest(tmp_path / "no-such-folder", tmp_path / "work", IngestConfig(), ctx_for(tmp_path))
     assert e.value.code == "UPLOAD_INVALID" and "does not exist" in e.value.message
     assert "path" in e.value.hint.lower() and "Upload" not in e.value.hint
     assert e.value.details["path"].endswith("no-such-folder")
+
 
 def write_fox_video(path: Path, n: int = 36, fps: int = 6, blur_every: int = 0) -> None:
     """A short H.264 mp4 from ngp_fox frames (each frame shown twice, so a sampler has choices)."""
