@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import functools
+import hashlib
 import os
 import subprocess
 import tempfile
@@ -30,7 +31,7 @@ def cpu_flags() -> str:
 
 
 @functools.lru_cache(maxsize=1)
-def march_flags() -> list[str]:
+def march_flags() -> tuple[str, ...]:
     """-march=native when the compiler accepts it, else AVX2+FMA when the CPU has them, else the default: a
     kernel built for instructions this CPU lacks dies of SIGILL, and the build folder is keyed by these flags
     and the CPU's, so a build is never loaded on a machine it was not made for."""
@@ -47,8 +48,22 @@ def march_flags() -> list[str]:
             except (OSError, subprocess.TimeoutExpired):
                 continue
             if r.returncode == 0:
-                return flags
-    return []
+                return tuple(flags)
+    return ()
+
+
+def build_digest(sources: list[Path], cflags: list[str]) -> str:
+    """A build's key: its sources, flags, torch version and this CPU's flags (a build made for another
+    machine or torch is never loaded)."""
+    import torch
+
+    h = hashlib.sha256()
+    for s in sources:
+        h.update(Path(s).read_bytes())
+    h.update(" ".join(cflags).encode())
+    h.update(torch.__version__.encode())
+    h.update(cpu_flags().encode())
+    return h.hexdigest()[:16]
 
 
 def build_extension(name: str, sources: list[Path], build_dir: Path, **kwargs: Any) -> ModuleType:

@@ -7,13 +7,12 @@ another machine never loads code built for a CPU it lacks.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import threading
 from pathlib import Path
 from types import ModuleType
 
-from worker.native import build_extension, cpu_flags, march_flags
+from worker.native import build_digest, build_extension, march_flags
 
 CSRC = Path(__file__).with_name("csrc")
 SOURCES = [CSRC / "raster.cpp", CSRC / "project.cpp", CSRC / "loss.cpp"]
@@ -31,16 +30,8 @@ def cache_root() -> Path:
 
 def build_spec() -> tuple[str, Path, list[str]]:
     """The extension's module name, build folder and compiler flags on this machine."""
-    import torch
-
     cflags = ["-O3", *march_flags(), "-fopenmp", "-ffp-contract=fast", "-fno-math-errno", "-std=c++17"]
-    h = hashlib.sha256()
-    for s in SOURCES:
-        h.update(s.read_bytes())
-    h.update(" ".join(cflags).encode())
-    h.update(torch.__version__.encode())
-    h.update(cpu_flags().encode())
-    digest = h.hexdigest()[:16]
+    digest = build_digest(SOURCES, cflags)
     return f"photofield_gs_{digest}", cache_root() / digest, cflags
 
 

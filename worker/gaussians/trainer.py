@@ -990,8 +990,9 @@ def view_fit(view_loss: dict[int, tuple[float, float]], names: list[str], ratio:
     vals = np.array(list(same.values()))
     med = float(np.median(vals))
     mad = float(np.median(np.abs(vals - med))) * 1.4826
-    out = [{"name": names[i], "loss": round(lo, 5), "ratio": round(lo / max(med, 1e-12), 2)}
-           for i, lo in sorted(same.items()) if len(vals) >= 5 and lo > ratio * med and lo > med + mads * mad]
+    out = [] if len(vals) < 5 else [  # too few views to say what the rest look like
+        {"name": names[i], "loss": round(lo, 5), "ratio": round(lo / max(med, 1e-12), 2)}
+        for i, lo in sorted(same.items()) if lo > ratio * med and lo > med + mads * mad]
     return {"median_loss": round(med, 5), "views": len(same), "scale": final, "outliers": out}
 
 

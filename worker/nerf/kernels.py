@@ -7,7 +7,6 @@ the repository (~/.cache/photofield/torch_ext/<hash of the source>), so later ru
 
 from __future__ import annotations
 
-import hashlib
 import os
 import threading
 from pathlib import Path
@@ -37,11 +36,10 @@ def native(required: bool = False):
             return None
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
-            from worker.native import build_extension, cpu_flags, march_flags
+            from worker.native import build_digest, build_extension, march_flags
 
             cflags = ["-O3", "-fopenmp", *march_flags(), "-DNDEBUG"]
-            digest = hashlib.sha256(_SRC.read_bytes() + torch.__version__.encode() + " ".join(cflags).encode()
-                                    + cpu_flags().encode()).hexdigest()[:16]
+            digest = build_digest([_SRC], cflags)
             build = Path(os.environ.get("PHOTOFIELD_CACHE", Path.home() / ".cache" / "photofield"))
             build = build / "torch_ext" / f"nerf_cpu_{digest}"
             _EXT = build_extension(f"photofield_nerf_cpu_{digest}", [_SRC], build,
