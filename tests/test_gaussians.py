@@ -92,10 +92,13 @@ def test_fused_render_parity_all_parameter_gradients(ext, deg):
         assert _rel(a[1][k], b[1][k]) < RTOL, k
 
 
-def test_loss_parity(ext):
+@pytest.mark.parametrize("size", [(37, 45), (70, 93), (37, 45)])
+def test_loss_parity(ext, size):
+    """The fused loss matches the torch reference; 70×93 spans several of its pointwise chunks (4096 pixels)
+    and blur strips (16 rows), and the sizes alternate because its scratch buffers are kept between calls."""
     g = torch.Generator().manual_seed(0)
-    a = torch.rand(37, 45, 3, generator=g)
-    b = (a + 0.1 * torch.randn(37, 45, 3, generator=g)).clamp(0, 1)
+    a = torch.rand(*size, 3, generator=g)
+    b = (a + 0.1 * torch.randn(*size, 3, generator=g)).clamp(0, 1)
     out = {}
     for backend in ("cpu", "torch"):
         x = a.clone().requires_grad_(True)

@@ -11,6 +11,9 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cmath>
@@ -177,6 +180,18 @@ static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
 static inline v8f vabs(v8f a) { return (v8f)((v8i)a & splati(0x7fffffff)); }
 
+// The lane sums of eight vectors, as one vector: {sum a, sum b, ..., sum h}. Ten one-vector sums were ~80
+// instructions a gaussian-tile pair in the backward pass; this is nine for eight of them.
+static inline v8f hsum8(v8f a, v8f b, v8f c, v8f d, v8f e, v8f f, v8f g, v8f h) {
+#if defined(__AVX__)
+  const __m256 u0 = _mm256_hadd_ps(_mm256_hadd_ps((__m256)a, (__m256)b), _mm256_hadd_ps((__m256)c, (__m256)d));
+  const __m256 u1 = _mm256_hadd_ps(_mm256_hadd_ps((__m256)e, (__m256)f), _mm256_hadd_ps((__m256)g, (__m256)h));
+  return (v8f)_mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20), _mm256_permute2f128_ps(u0, u1, 0x31));
+#else
+  return v8f{hsum(a), hsum(b), hsum(c), hsum(d), hsum(e), hsum(f), hsum(g), hsum(h)};
+#endif
+}
+
 // exp for x <= 0 (same polynomial as fast_exp)
 static inline v8f vexp(v8f x) {
   x = vmax(x, splat(-87.0f));
@@ -224,6 +239,29 @@ static inline bool row_span(float mx, float dy, float a, float b, float c, float
   return h0 <= h1 && xr >= 0.5f && xl <= 15.5f;
 }
 
+// One cache line per gaussian: what a gaussian-tile pair reads, gathered once per pass so that a pair costs one
+// line fetch (prefetched PF pairs ahead in the tile's list) instead of five, and the per-gaussian alpha bound
+// k2 = 2 ln(255 o) is computed once instead of per pair. The lists visit gaussians in depth order, i.e. at
+// random addresses: the first load of a gaussian's data was the forward pass's hottest instruction (perf).
+struct alignas(64) Rec {
+  float mx, my, ex, ey, a, b, c, o, r, g, bb, k2, pad[4];
+};
+constexpr int PF = 8;
+
+static std::vector<Rec> pack_records(const float* m, const float* ext, const float* cn, const float* op,
+                                     const float* col, int64_t n) {
+  std::vector<Rec> rec(static_cast<size_t>(n));
+#pragma omp parallel for schedule(static) num_threads(threads())
+  for (int64_t i = 0; i < n; ++i) {
+    Rec& q = rec[i];
+    q.mx = m[2 * i]; q.my = m[2 * i + 1]; q.ex = ext[2 * i]; q.ey = ext[2 * i + 1];
+    q.a = cn[3 * i]; q.b = cn[3 * i + 1]; q.c = cn[3 * i + 2]; q.o = op[i];
+    q.r = col[3 * i]; q.g = col[3 * i + 1]; q.bb = col[3 * i + 2];
+    q.k2 = 2.f * std::log(std::max(255.f * q.o, 1.f)) * 1.001f + 1e-4f;
+  }
+  return rec;
+}
+
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
 // tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]).
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
@@ -240,11 +278,9 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto image = torch::empty({H, W, 3}, torch::kFloat32);
   auto final_t = torch::empty({H, W}, torch::kFloat32);
   auto last = torch::empty({H, W}, torch::kInt32);
-  const float* m = means2d.data_ptr<float>();
-  const float* cn = conics.data_ptr<float>();
-  const float* col = colors.data_ptr<float>();
-  const float* op = opacities.data_ptr<float>();
-  const float* ext = extents.data_ptr<float>();
+  const std::vector<Rec> rec = pack_records(means2d.data_ptr<float>(), extents.data_ptr<float>(),
+                                            conics.data_ptr<float>(), opacities.data_ptr<float>(),
+                                            colors.data_ptr<float>(), means2d.size(0));
   const float* bg = background.data_ptr<float>();
   const int32_t* off = bins.offsets.data_ptr<int32_t>();
   const int32_t* ids = bins.ids.data_ptr<int32_t>();
@@ -271,16 +307,14 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     }
     const int s = off[tile], e = off[tile + 1];
     for (int k = s; k < e && n_active > 0; ++k) {
-      const int g = ids[k];
-      const float mx = m[2 * g], my = m[2 * g + 1];
+      if (k + PF < e) __builtin_prefetch(&rec[ids[k + PF]]);
+      const Rec& q = rec[ids[k]];
+      const float mx = q.mx, my = q.my;
       int r0, r1, h0, h1;
-      if (!tile_span(mx, my, ext[2 * g], ext[2 * g + 1], x0, y0, r0, r1, h0, h1)) continue;
-      const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
-      const float o = op[g];
-      const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
+      if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
+      const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
       const v8f kf = splat(static_cast<float>(k - s));
       v8i dead = splati(0);
-      const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
       for (int row = r0; row <= r1; ++row) {
         const float dy = static_cast<float>(y0 + row) + 0.5f - my;
         int rh0, rh1;
@@ -345,11 +379,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   std::vector<float> buf(static_cast<size_t>(nthreads) * n * NG, 0.f);
   std::vector<double> gbg(static_cast<size_t>(nthreads) * 3, 0.0);
 
-  const float* m = means2d.data_ptr<float>();
-  const float* cn = conics.data_ptr<float>();
-  const float* col = colors.data_ptr<float>();
-  const float* op = opacities.data_ptr<float>();
-  const float* ext = extents.data_ptr<float>();
+  const std::vector<Rec> rec = pack_records(means2d.data_ptr<float>(), extents.data_ptr<float>(),
+                                            conics.data_ptr<float>(), opacities.data_ptr<float>(),
+                                            colors.data_ptr<float>(), n);
   const float* bg = background.data_ptr<float>();
   const int32_t* off = offsets.data_ptr<int32_t>();
   const int32_t* idp = ids.data_ptr<int32_t>();
@@ -390,18 +422,20 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
       const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
       const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
       for (int k = kmax; k >= s; --k) {
+        if (k - PF >= s) {
+          __builtin_prefetch(&rec[idp[k - PF]]);
+          __builtin_prefetch(G + static_cast<size_t>(idp[k - PF]) * NG, 1);
+        }
         const int g = idp[k];
-        const float mx = m[2 * g], my = m[2 * g + 1];
+        const Rec& q = rec[g];
+        const float mx = q.mx, my = q.my;
         int r0, r1, h0, h1;
-        if (!tile_span(mx, my, ext[2 * g], ext[2 * g + 1], x0, y0, r0, r1, h0, h1)) continue;
-        const float a = cn[3 * g], b = cn[3 * g + 1], c = cn[3 * g + 2];
-        const float o = op[g];
-        const float r = col[3 * g], gg = col[3 * g + 1], bb = col[3 * g + 2];
+        if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
+        const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
         const v8f kf = splat(static_cast<float>(k - s));
         v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
             s_g = s_mx, s_bb = s_mx, s_abs = s_mx;
         const v8f zero = splat(0.f);
-        const float k2 = 2.f * std::log(std::max(255.f * o, 1.f)) * 1.001f + 1e-4f;
         for (int row = r0; row <= r1; ++row) {
           const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
           int rh0, rh1;
@@ -438,9 +472,12 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             s_c += -0.5f * dpow * dy * dy;
           }
         }
-        float* q = G + static_cast<size_t>(g) * NG;
-        q[0] += hsum(s_mx); q[1] += hsum(s_my); q[2] += hsum(s_a); q[3] += hsum(s_b); q[4] += hsum(s_c);
-        q[5] += hsum(s_o); q[6] += hsum(s_r); q[7] += hsum(s_g); q[8] += hsum(s_bb); q[9] += hsum(s_abs);
+        float* out = G + static_cast<size_t>(g) * NG;
+        v8f acc;
+        std::memcpy(&acc, out, sizeof(acc));
+        acc += hsum8(s_mx, s_my, s_a, s_b, s_c, s_o, s_r, s_g);
+        std::memcpy(out, &acc, sizeof(acc));
+        out[8] += hsum(s_bb); out[9] += hsum(s_abs);
       }
     }
   }

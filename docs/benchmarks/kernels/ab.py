@@ -1,0 +1,104 @@
+"""Rasterizer and loss kernels of two source trees, interleaved in one process (min over repetitions).
+
+    python docs/benchmarks/kernels/ab.py --run RUN_DIR --roots /path/a,/path/b [--reps 5] [--threads 2]
+
+Each root's worker/gaussians/csrc is built (cached by its sources) and loaded side by side. The model is RUN_DIR's
+model/ckpt.pt, projected once for 8 of its training views; every repetition times forward and backward of each
+root in turn on the same inputs, so a noisy shared machine slows both alike, and the minimum is reported. The
+fused loss is timed on random 200² and 400² images with SSIM on. The outputs of the roots are compared too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
+
+from worker import native  # noqa: E402
+from worker.gaussians import _ext  # noqa: E402
+
+
+def load(root: Path):
+    srcs = [root / "worker/gaussians/csrc" / f for f in ("raster.cpp", "project.cpp", "loss.cpp")]
+    _, _, cflags = _ext.build_spec()
+    digest = native.build_digest(srcs, cflags)
+    return native.build_extension(f"photofield_gs_{digest}", srcs, _ext.cache_root() / digest, extra_cflags=cflags,
+                                  extra_ldflags=["-fopenmp"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--roots", required=True)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    from worker.gaussians import backends as B
+    from worker.scene import Scene
+
+    roots = [Path(r) for r in a.roots.split(",")]
+    mods = [load(r) for r in roots]
+    for m in mods:
+        m.set_num_threads(a.threads)
+    torch.set_num_threads(1)
+    scene = Scene.load(a.run / "scene" if (a.run / "scene").exists() else a.run / "sfm" / "scene")
+    st = torch.load(a.run / "model" / "ckpt.pt", map_location="cpu", weights_only=False)
+    p = {k: v.detach() for k, v in st["params"].items()}
+    deg = int(st.get("sh_degree", 3))
+    inputs = []
+    for c in scene.train[:: max(1, len(scene.train) // 8)][:8]:
+        cam = B.CamT.from_camera(c)
+        args = (cam.viewmat.contiguous(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, B.NEAR, B.BLUR)
+        proj = mods[0].project_forward(p["means"], p["quats"], p["scales"], p["opacities"], p["sh0"], p["shN"], deg,
+                                       *args)
+        inputs.append((*proj, cam.width, cam.height))
+    bg = torch.ones(3)
+    grads = [torch.randn(h, w, 3, generator=torch.Generator().manual_seed(i)) * 0.01
+             for i, (*_, w, h) in enumerate(inputs)]
+    best = [[float("inf")] * 2 for _ in mods]
+    first = {}
+    for rep in range(a.reps):
+        for j, mod in enumerate(mods):
+            tf = tb = 0.0
+            for i, (m2, cn, col, op, dep, ext, w, h) in enumerate(inputs):
+                t0 = time.perf_counter()
+                img, ft, last, off, ids, _ = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
+                t1 = time.perf_counter()
+                g = mod.rasterize_backward(m2, cn, col, op, ext, bg, off, ids, ft, last, grads[i], w, h)
+                tf += t1 - t0
+                tb += time.perf_counter() - t1
+                if rep == 0 and i == 0:
+                    first[j] = (img, g)
+            best[j][0] = min(best[j][0], tf / len(inputs))
+            best[j][1] = min(best[j][1], tb / len(inputs))
+    loss_ms = [{} for _ in mods]
+    for s in (200, 400):
+        x, y = torch.rand(s, s, 3), torch.rand(s, s, 3)
+        for _ in range(a.reps * 2):
+            for j, mod in enumerate(mods):
+                t0 = time.perf_counter()
+                mod.l1_ssim_loss(x, y, 0.2)
+                loss_ms[j][s] = min(loss_ms[j].get(s, 1e9), (time.perf_counter() - t0) * 1e3)
+    rows = []
+    for j, r in enumerate(roots):
+        rows.append({"root": str(r), "gaussians": int(p["means"].shape[0]), "size": list(inputs[0][-2:]),
+                     "threads": a.threads, "raster_fwd_ms": round(best[j][0] * 1e3, 2),
+                     "raster_bwd_ms": round(best[j][1] * 1e3, 2),
+                     **{f"loss_ssim_{s}px_ms": round(v, 2) for s, v in loss_ms[j].items()}})
+        print(json.dumps(rows[-1]))
+    for j in range(1, len(mods)):
+        (ia, ga), (ib, gb) = first[0], first[j]
+        diff = [float((x - y).abs().max() / (x.abs().max() + 1e-12)) for x, y in zip(ga, gb, strict=True)]
+        print(json.dumps({"vs": str(roots[j]), "image_max_abs_diff": float((ia - ib).abs().max()),
+                          "grad_max_rel_diff": max(diff)}))
+
+
+if __name__ == "__main__":
+    main()
