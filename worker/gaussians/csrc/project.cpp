@@ -176,12 +176,14 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   const int64_t n = means.size(0);
   const int K = static_cast<int>(shN.size(1));
   const int deg = static_cast<int>(sh_degree);
-  auto gP = torch::zeros({n, 3}, torch::kFloat32);
-  auto gQ = torch::zeros({n, 4}, torch::kFloat32);
-  auto gS = torch::zeros({n, 3}, torch::kFloat32);
-  auto gO = torch::zeros({n}, torch::kFloat32);
-  auto gS0 = torch::zeros({n, 1, 3}, torch::kFloat32);
-  auto gSN = torch::zeros({n, K, 3}, torch::kFloat32);
+  // empty, not zeros: the loop writes every row (zeros for the culled), where torch's fill zeroed ~30 MB at
+  // 120k gaussians with SH 3 on one thread before the loop overwrote most of it
+  auto gP = torch::empty({n, 3}, torch::kFloat32);
+  auto gQ = torch::empty({n, 4}, torch::kFloat32);
+  auto gS = torch::empty({n, 3}, torch::kFloat32);
+  auto gO = torch::empty({n}, torch::kFloat32);
+  auto gS0 = torch::empty({n, 1, 3}, torch::kFloat32);
+  auto gSN = torch::empty({n, K, 3}, torch::kFloat32);
   const float* P = means.data_ptr<float>();
   const float* Q = quats.data_ptr<float>();
   const float* LS = log_scales.data_ptr<float>();
@@ -203,7 +205,11 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     // opacity (sigmoid) gets its gradient even when culled only through the rasterizer, which is 0 then
     const float o = OP[i];
     pgO[i] = GOP[i] * o * (1.f - o);
-    if (!(EXT[2 * i] > 0.f)) continue;
+    if (!(EXT[2 * i] > 0.f)) {
+      std::fill_n(pgP + 3 * i, 3, 0.f); std::fill_n(pgQ + 4 * i, 4, 0.f); std::fill_n(pgS + 3 * i, 3, 0.f);
+      std::fill_n(pgS0 + 3 * i, 3, 0.f); std::fill_n(pgSN + i * K * 3, K * 3, 0.f);
+      continue;
+    }
     const float* p = P + 3 * i;
     const float* R = cam.R;
     // colour backward (direction has no gradient)
@@ -218,6 +224,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
         pgS0[3 * i + ch] = basis[0] * g;
         for (int k = 1; k < nb; ++k) pgSN[(i * K + (k - 1)) * 3 + ch] = basis[k] * g;
       }
+      std::fill(pgSN + (i * K + std::max(nb - 1, 0)) * 3, pgSN + (i + 1) * K * 3, 0.f);  // bands above the degree
     }
     const float x = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + cam.t[0];
     const float y = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + cam.t[1];
