@@ -527,6 +527,18 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     trf.curve += [{"t": t_full + 10 * i, "psnr": 25.0, "n_gaussians": 400 + 10 * i} for i in range(3)]
     trf._gate_growth(f)
     assert trf.growth["stopped"] == "psnr"
+    # a flat window that leaves less headroom under the ceiling than it grew does not freeze the count: it
+    # reaches the ceiling within a window anyway, and then trains on (no compaction, no short refinement)
+    tr3 = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr3.fresh()
+    n3 = tr3.n
+    tr3.curve = [point(t_full, 26.0, 0.5, n3 - 60), point(t_full + 20, 26.0, 0.5, n3 - 30), point(t_full + 40, 26.0, 0.5, n3)]
+    tr3.budget = n3 + 60  # the window grew by 60
+    tr3._gate_growth(f)
+    assert tr3.growth["stopped"] is None and tr3.growth["near_ceiling"] == 1 and tr3.compaction is None
+    tr3.budget = n3 + 61  # more headroom than the window grew: the same window freezes it
+    tr3._gate_growth(f)
+    assert tr3.growth["stopped"] == "psnr" and tr3.refine is not None
     # a count stopped by the ceiling is still wanting: no refinement window, it trains on to a plateau
     tr2 = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr2.fresh()

@@ -718,6 +718,13 @@ class Trainer:
         if gain >= c.grow_min_db * w:
             self.growth["misses"] = 0
             return
+        if self.budget - self.n <= cur["n_gaussians"] - prev["n_gaussians"]:
+            # a freeze would save less than this window grew: the count reaches the ceiling within a window
+            # and then trains on to a plateau, so one flat window (a few held-out views, noisy) must not flip
+            # the run to compaction and a short refinement (lego on a slow machine froze at 113k of 120k,
+            # was compacted to 68k and refined to 411 s: 30.69 dB, where reaching the ceiling gave 31.85)
+            self.growth["near_ceiling"] = self.growth.get("near_ceiling", 0) + 1
+            return
         # a window that did not pay; the count freezes after grow_patience of them in a row
         self.growth["misses"] = self.growth.get("misses", 0) + 1
         if self.growth["misses"] >= c.grow_patience:
