@@ -29,8 +29,8 @@ struct Window {
 };
 
 // Both blurs run over strips of STRIP output rows of one plane at a time, so a strip's intermediate rows stay in
-// cache (two whole-image passes through a 15-plane buffer were memory-bound: 65 ms a 400×400 step, now ~10),
-// and each loop is tap-outer, pixel-inner, which vectorises over x.
+// cache, and each loop is tap-outer, pixel-inner, which vectorises over x (the per-pixel tap sums and the
+// scatter through memory did not; with the pointwise loops below, the loss went from 44 to 11 ms at 400²).
 constexpr int STRIP = 16;
 
 static inline void row_blur(const float* src, float* dst, int Wo, const Window& win) {  // dst[x] = sum_j w_j src[x+j]
