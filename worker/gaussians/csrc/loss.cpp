@@ -108,6 +108,19 @@ void blur_full(const float* in, float* out, int k, int H, int W, const Window& w
   }
 }
 
+// The per-channel pointwise loops run as jobs of (channel, CH-pixel chunk): one channel plane each, so a
+// chunk's inner loop is contiguous and vectorises.
+constexpr int64_t CH = 4096;
+struct Chunk {
+  int c;
+  int64_t i0, i1;
+};
+static inline int64_t chunk_jobs(int64_t n) { return 3 * ((n + CH - 1) / CH); }
+static inline Chunk chunk_of(int64_t job, int64_t n) {
+  const int64_t i0 = (job / 3) * CH;
+  return {static_cast<int>(job % 3), i0, std::min(n, i0 + CH)};
+}
+
 }  // namespace
 
 // pred, gt: H×W×3 float32. Returns {loss [] float32, grad_pred H×W×3, l1 [], ssim []}.
@@ -124,7 +137,6 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
   const float inv_n = 1.f / static_cast<float>(3 * hw);
   // the pointwise loops run over chunks with a float sum inside each (vectorised; a double running sum over
   // the whole image was one dependent chain) and a double sum across them
-  constexpr int64_t CH = 4096;
   const int64_t n3 = static_cast<int64_t>(3 * hw);
   double l1 = 0.0;
 #pragma omp parallel for reduction(+ : l1) schedule(dynamic, 4) num_threads(threads())
@@ -157,9 +169,8 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     float* full = full_buf.data();
     const int64_t nhw = static_cast<int64_t>(hw), nho = static_cast<int64_t>(ho_wo);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
-    for (int64_t job = 0; job < 3 * ((nhw + CH - 1) / CH); ++job) {
-      const int c = static_cast<int>(job % 3);
-      const int64_t i0 = (job / 3) * CH, i1 = std::min(nhw, i0 + CH);
+    for (int64_t job = 0; job < chunk_jobs(nhw); ++job) {
+      const auto [c, i0, i1] = chunk_of(job, nhw);
       float* px = planes + (0 * 3 + c) * hw;
       float* py = planes + (1 * 3 + c) * hw;
       float* pxx = planes + (2 * 3 + c) * hw;
@@ -177,9 +188,8 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     const float scale = -w / static_cast<float>(3 * ho_wo);
     double ssum = 0.0;
 #pragma omp parallel for reduction(+ : ssum) schedule(dynamic, 1) num_threads(threads())
-    for (int64_t job = 0; job < 3 * ((nho + CH - 1) / CH); ++job) {
-      const int c = static_cast<int>(job % 3);
-      const int64_t i0 = (job / 3) * CH, i1 = std::min(nho, i0 + CH);
+    for (int64_t job = 0; job < chunk_jobs(nho); ++job) {
+      const auto [c, i0, i1] = chunk_of(job, nho);
       const float* bmx = blurred + (0 * 3 + c) * ho_wo;
       const float* bmy = blurred + (1 * 3 + c) * ho_wo;
       const float* bxx = blurred + (2 * 3 + c) * ho_wo;
@@ -209,9 +219,8 @@ std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, do
     ssim_mean = ssum / static_cast<double>(3 * ho_wo);
     blur_full(gm, full, 9, H, W, win);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
-    for (int64_t job = 0; job < 3 * ((nhw + CH - 1) / CH); ++job) {
-      const int c = static_cast<int>(job % 3);
-      const int64_t i0 = (job / 3) * CH, i1 = std::min(nhw, i0 + CH);
+    for (int64_t job = 0; job < chunk_jobs(nhw); ++job) {
+      const auto [c, i0, i1] = chunk_of(job, nhw);
       const float* f0 = full + (0 * 3 + c) * hw;
       const float* f1 = full + (1 * 3 + c) * hw;
       const float* f2 = full + (2 * 3 + c) * hw;
