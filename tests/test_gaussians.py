@@ -624,7 +624,17 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     # held-out views that show the view dependence: no band can go
     tr.eval_gt = [torch.from_numpy(tr.render_np(c, 3)) for c in tr.eval_cams]
     tr.prune_sh()
-    assert tr.sh_pruning["to"] == 3 and tr.params["shN"].shape[1] == 15 and tr.sh_cap is None
+    assert tr.sh_pruning["to"] == 3 and tr.params["shN"].shape[1] == 15 and tr.sh_cap == 3
+    # judged where the schedule had one band on, a kept band caps the degree: the bands after it were never
+    # judged, so they never switch on (a run once ended at SH 3 with bands 2 and 3 unjudged)
+    early = Trainer(scene, tmp_path / "early", make_config("auto", {**FAST, "sh_up_fracs": (0.0, 0.5, 0.5)}),
+                    StageContext(out_dir=tmp_path / "early"))
+    early.fresh()
+    early.eval_gt = [torch.from_numpy(early.render_np(c, 3)) for c in early.eval_cams]
+    early.elapsed = 0.1 * early.cfg.max_seconds
+    assert early.sh_degree(early.frac()) == 1
+    early.prune_sh()
+    assert early.sh_pruning["from"] == 1 and early.sh_cap == early.sh_pruning["to"] and early.sh_degree(1.0) <= 1
     # held-out views with view-independent colour: every band goes, and the exports carry none
     tr.eval_gt = [torch.from_numpy(tr.render_np(c, 0)) for c in tr.eval_cams]
     tr.prune_sh()
@@ -735,6 +745,12 @@ def test_cuda_backend_dispatch(monkeypatch):
     assert img.shape == (10, 20, 3) and calls["n"] == 5 and calls["sh_degree"] == 3
     assert calls["sh"] == (5, 16, 3) and calls["w"] == 20 and float(calls["K"][0, 0, 0]) == 40.0
     assert info["visible"].shape == (5,)
+    # densification reads each gaussian's own gradient through gsplat's camera axis
+    from worker.gaussians.trainer import grow_stat
+
+    info["means2d"].grad = torch.tensor([[[1.0, 0.0], [0.0, 2.0], [0.0, 0.0], [3.0, 4.0], [0.5, 0.0]]])
+    stat = grow_stat(info, types.SimpleNamespace(width=20, height=10))
+    assert stat.tolist() == pytest.approx([10.0, 10.0, 0.0, math.hypot(30.0, 20.0), 5.0])
 
     monkeypatch.setitem(sys.modules, "gsplat", None)  # import gsplat -> ImportError
     with pytest.raises(RuntimeError, match="gsplat"):

@@ -632,8 +632,9 @@ class Trainer:
                     "refined" if self.refine is not None else "budget"
                 break
             ctx.check_cancel()
-            if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at and self.refine is not None:
-                self.prune_sh()  # the rest of the schedule tunes the kept bands
+            if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at and self.refine is not None \
+                    and self.sh_degree(f) >= self.sh_degree(1.0):
+                self.prune_sh()  # every band is on and trained; the rest of the schedule tunes the kept ones
             if self.elapsed >= next_eval and self._at_eval_phase(f):
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
@@ -825,6 +826,7 @@ class Trainer:
                     break
                 keep, cost = d, loss
         self.sh_pruning = {"from": deg, "to": keep, "cost_db": round(cost, 4), "bar_db": self.cfg.sh_prune_db}
+        self.sh_cap = keep  # a band the schedule has not switched on yet stays off: it was not judged
         if keep == deg:
             return
         k = (keep + 1) ** 2 - 1
@@ -887,12 +889,8 @@ class Trainer:
         tm.add("raster_fwd_kernel", st.get("raster_s", 0.0))
         tm.add("raster_bwd_kernel", st.get("raster_bwd_s", 0.0))
         with tm("densify_stats"):
-            g = info["stats"].get("means2d_grad")
-            if g is None and info["means2d"] is not None:
-                g = info["means2d"].grad
-            if f < cfg.densify_until_frac and g is not None:
-                g = g.detach()
-                g = torch.stack([g[:, 0] * cam.width * 0.5, g[:, 1] * cam.height * 0.5], dim=-1).norm(dim=-1)
+            g = grow_stat(info, cam) if f < cfg.densify_until_frac else None
+            if g is not None:
                 vis = info["visible"].to(g.device)
                 # dense masked adds, not boolean indexing (4 gathers/scatters of ~100k rows each step)
                 self.grad_acc += torch.where(vis, g, 0.0).cpu()
@@ -982,6 +980,19 @@ class Trainer:
         write_json(out / "eval" / "metrics.json", metrics)
         self.ctx.progress(1.0, "done", step=self.step, psnr=ev["psnr"], n_gaussians=self.n)
         return metrics
+
+
+def grow_stat(info: dict[str, Any], cam: Camera) -> torch.Tensor | None:
+    """A step's densification statistic per gaussian: the norm of its screen-space gradient in NDC units (× half
+    the view's size), as 3DGS's threshold is. gsplat's means2d carries a leading camera axis ([1, N, 2]): read
+    as [N, 2] it gave every gaussian the same value."""
+    g = info["stats"].get("means2d_grad")
+    if g is None and info["means2d"] is not None:
+        g = info["means2d"].grad
+    if g is None:
+        return None
+    g = g.detach().reshape(-1, 2)
+    return torch.stack([g[:, 0] * cam.width * 0.5, g[:, 1] * cam.height * 0.5], dim=-1).norm(dim=-1)
 
 
 def view_fit(view_loss: dict[int, tuple[float, float]], names: list[str], ratio: float = 3.0,
