@@ -630,11 +630,17 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     early = Trainer(scene, tmp_path / "early", make_config("auto", {**FAST, "sh_up_fracs": (0.0, 0.5, 0.5)}),
                     StageContext(out_dir=tmp_path / "early"))
     early.fresh()
-    early.eval_gt = [torch.from_numpy(early.render_np(c, 3)) for c in early.eval_cams]
+    with torch.no_grad():
+        early.params["opacities"].fill_(2.0)
+        early.params["shN"].copy_(torch.randn_like(early.params["shN"]) * 0.5)
+    early.eval_gt = [torch.from_numpy(early.render_np(c, 1)) for c in early.eval_cams]  # band 1 is needed
     early.elapsed = 0.1 * early.cfg.max_seconds
     assert early.sh_degree(early.frac()) == 1
     early.prune_sh()
-    assert early.sh_pruning["from"] == 1 and early.sh_cap == early.sh_pruning["to"] and early.sh_degree(1.0) <= 1
+    assert early.sh_pruning["from"] == 1 and early.sh_pruning["to"] == 1 and early.sh_cap == 1
+    assert early.sh_degree(1.0) == 1
+    # the unjudged bands' coefficients leave the model (and its exports)
+    assert early.params["shN"].shape[1] == 3 and early.opt.m["shN"].shape[1] == 3
     # held-out views with view-independent colour: every band goes, and the exports carry none
     tr.eval_gt = [torch.from_numpy(tr.render_np(c, 0)) for c in tr.eval_cams]
     tr.prune_sh()

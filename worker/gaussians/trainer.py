@@ -827,9 +827,9 @@ class Trainer:
                 keep, cost = d, loss
         self.sh_pruning = {"from": deg, "to": keep, "cost_db": round(cost, 4), "bar_db": self.cfg.sh_prune_db}
         self.sh_cap = keep  # a band the schedule has not switched on yet stays off: it was not judged
-        if keep == deg:
-            return
         k = (keep + 1) ** 2 - 1
+        if self.params["shN"].shape[1] == k:
+            return  # (bands above a kept degree that were never on are dropped too: the exports carry none)
         shN = self.params["shN"].detach()[:, :k].contiguous().requires_grad_(True)
         self.params["shN"] = shN
         self.opt.params = self.params
