@@ -107,20 +107,27 @@ def main() -> None:
     threads = free_cores()
     torch.set_num_threads(threads)
     run = out / name
+    ckpt = out / os.environ.get("CKPT", "freeze.pt")
+    if name != "freeze" and not ckpt.exists():
+        sys.exit(f"{ckpt} is missing: run stage 1 first (a run whose growth never froze has no refinement to "
+                 "branch from)")
     if run.exists():
         shutil.rmtree(run)
     if name == "freeze":
+        (out / "freeze.pt").unlink(missing_ok=True)
         _stage1(T, out, "--precompact" in sys.argv)
     else:
         _branch(T, opts)
         (run / "model").mkdir(parents=True)
-        shutil.copy(out / os.environ.get("CKPT", "freeze.pt"), run / "model" / T.CKPT)
+        shutil.copy(ckpt, run / "model" / T.CKPT)
     split = "test" if "lego" in ds else "every-8th"
     ctx = StageContext(out_dir=run, threads=threads, seed=0, resume=True, scene_cache=out / "sfm-cache")
     reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", "auto", opts, split,
                                    sfm_cache=out / "sfm-cache"), ctx)
     x = json.loads((run / "eval" / "metrics.json").read_text())
     print(name, f'{x["psnr"]:.3f} dB', x["train_seconds"], "s", x["model_bytes"], "B", "SH", x["sh_degree"], flush=True)
+    if name == "freeze" and not (out / "freeze.pt").exists():
+        print(f'growth never froze (stopped: {x["growth"].get("stopped")}): no refinement to branch from', flush=True)
 
 
 if __name__ == "__main__":
