@@ -1,8 +1,8 @@
 """Paired A/B of what `auto` does after its growth freezes (compaction, SH pruning, refinement).
 
 A whole `auto` run cannot rank such changes: where growth freezes moves from run to run (fox on one machine:
-143, 174, 208 and 229 s), and the final PSNR with it (±0.3 dB). So stage 1 trains `auto` once and keeps its
-checkpoint at the start of refinement (and, with --precompact, the state just before compaction); each
+143, 174, 198, 208, 230 and 259 s), and the final PSNR with it (±0.3 dB). So stage 1 trains `auto` once and
+keeps its checkpoint at the start of refinement (and, with --precompact, the state just before compaction); each
 branch resumes from that copy with its own options. Resumed with the same options, or with another view
 order, branches agree within 0.01 dB on fox (docs/benchmarks/suites/README.md, session 14).
 
