@@ -656,6 +656,71 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     assert st["sh_cap"] == 0 and st["sh_pruning"]["to"] == 0
 
 
+def test_sparse_sh_rows_are_the_fewest_holding_the_share():
+    from worker.gaussians.trainer import sparse_sh_rows
+
+    shN = torch.zeros(6, 15, 3)
+    shN[:, 0, 0] = torch.tensor([1.0, 3.0, 0.0, 2.0, 5.0, 1.0])
+    weight = torch.tensor([4.0, 1.0, 9.0, 1.0, 0.0, 1.0])  # energies 4, 9, 0, 4, 0 (never seen), 1: total 18
+    assert sparse_sh_rows(weight, shN, 0.5).tolist() == [1]  # 9 of 18
+    assert sparse_sh_rows(weight, shN, 0.51).tolist()[0] == 1 and len(sparse_sh_rows(weight, shN, 0.51)) == 2
+    assert sorted(sparse_sh_rows(weight, shN, 0.99).tolist()) == [0, 1, 3, 5]  # zero energy is never needed
+    assert len(sparse_sh_rows(weight, torch.zeros(6, 15, 3), 0.9)) == 0
+
+
+def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tmp_path, datasets, ext):
+    from worker.gaussians.trainer import Trainer, model_arrays
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
+    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.02, "sh_sparse_share": 0.95, "sh_up_fracs": (0.0, 0.0, 0.0)})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    n = tr.n
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        tr.params["opacities"].fill_(2.0)
+        tr.params["shN"].zero_()
+        tr.params["shN"][: n // 3] = torch.randn(n // 3, 15, 3, generator=g) * 0.5  # a third view-dependent
+        marked = tr.params["means"][: n // 3].clone()
+    tr.eval_gt = [torch.from_numpy(tr.render_np(c, 3)) for c in tr.eval_cams]
+    dense = X.write_ply(tmp_path / "dense.ply", model_arrays(tr.params))
+    tr.prune_sh()
+    sp = tr.sh_pruning
+    assert sp["mode"] == "sparse" and sp["to"] == 3 and tr.sh_degree(1.0) == 3
+    m = tr.sh_rows
+    assert sp["rows"] == m and 0 < m <= n // 3 and tr.n == n  # only gaussians with bands can need them
+    # the rows kept come first and are the view-dependent ones; the rest carry no bands, nor moments
+    kept = tr.params["means"][:m]
+    assert bool((kept[:, None, :] == marked[None]).all(-1).any(1).all())
+    assert float(tr.params["shN"][m:].abs().max()) == 0.0 and float(tr.opt.m["shN"][m:].abs().max()) == 0.0
+    assert sp["sparse_cost_db"] < 0.5
+    # training on keeps them view-independent while the kept bands go on learning
+    before = tr.params["shN"][:m].detach().clone()
+    tr.train_step(0.95)
+    assert float(tr.params["shN"][m:].abs().max()) == 0.0
+    assert not torch.equal(tr.params["shN"][:m].detach(), before)
+    assert tr.state()["sh_rows"] == m
+    tr.densify(0.1)  # the count is fixed once the rows are ordered
+    assert tr.n == n
+    # splat.ply carries the bands for those rows alone, and reads back whole
+    arrays = model_arrays(tr.params, tr.sh_rows)
+    size = X.write_ply(tmp_path / "sparse.ply", arrays)
+    assert size < dense
+    header = (tmp_path / "sparse.ply").read_bytes()[:4000].split(b"end_header")[0].decode()
+    assert f"element sh_rest {m}" in header and "f_rest" not in header.split("element sh_rest")[0]
+    back = X.read_ply(tmp_path / "sparse.ply")
+    rest = arrays["shN"].transpose(0, 2, 1).reshape(n, 45)
+    assert np.array_equal(np.stack([back[f"f_rest_{i}"] for i in range(45)], axis=1), rest)
+    # held-out views without view dependence: every band goes, none kept sparse
+    tr2 = Trainer(scene, tmp_path / "flat", cfg, StageContext(out_dir=tmp_path / "flat"))
+    tr2.fresh()
+    with torch.no_grad():
+        tr2.params["shN"].copy_(torch.randn_like(tr2.params["shN"]) * 0.01)
+    tr2.eval_gt = [torch.from_numpy(tr2.render_np(c, 0)) for c in tr2.eval_cams]
+    tr2.prune_sh()
+    assert tr2.sh_pruning["to"] == 0 and tr2.sh_rows is None and tr2.params["shN"].shape[1] == 0
+
+
 def test_compaction_drops_what_the_views_do_not_see_and_keeps_what_they_need(tmp_path, datasets, ext):
     from worker.gaussians.backends import SH_C0
     from worker.gaussians.trainer import Trainer

@@ -51,6 +51,11 @@ class GaussiansConfig:
     # where in a refinement window the bands are pruned (the schedule's fraction): the rest of the window tunes
     # the bands kept (1.0 = after training, nothing tuned); a run without refinement prunes after training
     sh_prune_at: float = 1.0
+    # > 0: where the pruning keeps bands, keep them per gaussian: on the fewest gaussians that hold this share of
+    # the view-dependent colour's energy (Σ blending weight × |SH coefficients|², over the training views), the
+    # rest view-independent (splat.ply then carries their coefficients in an `sh_rest` element for those rows
+    # only). Fox: 30 % of the gaussians held 81 % of the energy and 80 % of what the bands were worth held out
+    sh_sparse_share: float = 0.0
     # a scene without points (known poses): "triangulate" them from the poses (worker/sfm/triangulate.py) and
     # start there; "random": init_random points inside the cameras' frustums (also the fallback when
     # triangulation finds too few)
@@ -82,6 +87,11 @@ class GaussiansConfig:
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0
     lr_means: float = 1.6e-4  # × scene extent, decays ×0.01 over the budget
+    # from lr_anneal_from (the schedule's fraction) every other learning rate decays geometrically to
+    # lr_anneal_to × its own by the end (1.0 = constant): the last steps then average over the views instead of
+    # fitting the last few seen (view-dependent colour follows them most)
+    lr_anneal_from: float = 1.0
+    lr_anneal_to: float = 1.0
     lr_scales: float = 5e-3
     lr_quats: float = 1e-3
     lr_opacities: float = 5e-2
@@ -142,12 +152,15 @@ PRESETS: dict[str, GaussiansConfig] = {
     # held-out PSNR at that resolution improves (two rounds together under 0.2 dB freeze it); once growth stops
     # paying it drops the least-contributing gaussians worth < 0.5 dB held-out and refines at full resolution
     # for a third of the time growth took (a count that hit the ceiling trains on at full resolution to a
-    # plateau); the SH bands are kept only where they are worth 0.2 dB held-out, pruned at 0.8 of refinement so
-    # that its rest tunes the bands kept; max_seconds is a cap, under half of quality's
+    # plateau); the SH bands are kept where they are worth 0.05 dB held-out, and then only on the gaussians that
+    # hold 80 % of the view-dependent energy, decided at 0.8 of refinement so that its rest tunes the bands
+    # kept; from half the schedule the learning rates anneal to 0.1×; max_seconds is a cap, under half of
+    # quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        refine_frac=0.33, sh_prune_db=0.2, sh_prune_at=0.8, eval_from="train", judge_res="train",
+        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_share=0.8, sh_prune_at=0.8, lr_anneal_from=0.5,
+        lr_anneal_to=0.1, eval_from="train", judge_res="train",
         full_res_after_growth=True, compact_db=0.5, eval_before_densify=True,
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,

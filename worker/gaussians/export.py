@@ -69,45 +69,69 @@ def ply_properties(n_rest: int) -> list[str]:
     return names
 
 
-def write_ply(path: Path, g: dict[str, np.ndarray]) -> int:
+def write_ply(path: Path, g: dict[str, Any]) -> int:
+    """INRIA-layout binary PLY. With g["sh_rows"] (sparse SH: only the first sh_rows gaussians carry bands above
+    0) the vertex element has no f_rest, and an `sh_rest` element after it holds f_rest for those rows alone:
+    a reader that knows only the vertex element gets a valid degree-0 model."""
     n = g["means"].shape[0]
     shN = g["shN"]
     k = shN.shape[1]
+    sparse = g.get("sh_rows")
+    # INRIA layout: f_rest is channel-major (all R coefficients, then G, then B)
+    rest = shN.transpose(0, 2, 1).reshape(n, 3 * k)
     cols = [g["means"], np.zeros((n, 3), np.float32), g["sh0"].reshape(n, 3),
-            # INRIA layout: f_rest is channel-major (all R coefficients, then G, then B)
-            shN.transpose(0, 2, 1).reshape(n, 3 * k), g["opacities"].reshape(n, 1), g["scales"], g["quats"]]
+            rest if sparse is None else rest[:, :0], g["opacities"].reshape(n, 1), g["scales"], g["quats"]]
     data = np.ascontiguousarray(np.concatenate(cols, axis=1).astype("<f4"))
-    names = ply_properties(k)
+    names = ply_properties(k if sparse is None else 0)
     header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
-    header += "".join(f"property float {nm}\n" for nm in names) + "end_header\n"
+    header += "".join(f"property float {nm}\n" for nm in names)
+    tail = b""
+    if sparse is not None and k:
+        m = int(sparse)
+        header += f"element sh_rest {m}\n" + "".join(f"property float f_rest_{i}\n" for i in range(3 * k))
+        tail = np.ascontiguousarray(rest[:m].astype("<f4")).tobytes()
+    header += "end_header\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     with open(tmp, "wb") as f:
         f.write(header.encode("ascii"))
         f.write(data.tobytes())
+        f.write(tail)
     tmp.replace(path)
     return path.stat().st_size
 
 
 def read_ply(path: Path) -> dict[str, np.ndarray]:
-    """Reads a binary little-endian float-only vertex PLY (our export) into {property: array}."""
+    """Reads a binary little-endian float-only PLY (our export) into {property: array} over the vertices; an
+    `sh_rest` element (sparse SH) fills f_rest for its first rows, zero for the rest."""
     raw = Path(path).read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     header = raw[:end].decode("ascii").splitlines()
     if header[0] != "ply" or "binary_little_endian" not in header[1]:
         raise ValueError("not a binary little-endian PLY")
-    n = 0
-    names: list[str] = []
+    elements: list[tuple[str, int, list[str]]] = []
     for line in header:
         parts = line.split()
-        if parts[:2] == ["element", "vertex"]:
-            n = int(parts[2])
+        if parts and parts[0] == "element":
+            elements.append((parts[1], int(parts[2]), []))
         elif parts and parts[0] == "property":
             if parts[1] != "float":
                 raise ValueError(f"unsupported property type {parts[1]}")
-            names.append(parts[2])
-    data = np.frombuffer(raw, dtype="<f4", count=n * len(names), offset=end).reshape(n, len(names))
-    return {nm: data[:, i] for i, nm in enumerate(names)}
+            elements[-1][2].append(parts[2])
+    out: dict[str, np.ndarray] = {}
+    off, n = end, 0
+    for name, count, props in elements:
+        data = np.frombuffer(raw, dtype="<f4", count=count * len(props), offset=off).reshape(count, len(props))
+        off += data.nbytes
+        if name == "vertex":
+            n = count
+            out.update({nm: data[:, i] for i, nm in enumerate(props)})
+        elif name == "sh_rest":
+            for i, nm in enumerate(props):
+                col = np.zeros(n, np.float32)
+                col[:count] = data[:, i]
+                out[nm] = col
+    return out
 
 
 def write_splat(path: Path, g: dict[str, np.ndarray]) -> int:

@@ -296,8 +296,12 @@ def _ckpt_save(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def model_arrays(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    return {k: params[k].detach().cpu().numpy().astype(np.float32) for k in PARAM_NAMES}
+def model_arrays(params: dict[str, torch.Tensor], sh_rows: int | None = None) -> dict[str, Any]:
+    """The exported arrays; sh_rows (sparse SH): only the first sh_rows gaussians carry bands above 0."""
+    g: dict[str, Any] = {k: params[k].detach().cpu().numpy().astype(np.float32) for k in PARAM_NAMES}
+    if sh_rows is not None:
+        g["sh_rows"] = int(sh_rows)
+    return g
 
 
 class Trainer:
@@ -331,6 +335,8 @@ class Trainer:
         self.eval_views = Views(self.eval_cams, scene.background, 1.0)  # the held-out views at lower scales
         self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
         self.sh_cap: int | None = None  # SH degree kept after pruning
+        # sparse SH (sh_sparse_share): only the first sh_rows gaussians carry bands above 0; the rest stay zero
+        self.sh_rows: int | None = None
         self.sh_pruning: dict[str, Any] | None = None
         self.compaction: dict[str, Any] | None = None
         # auto: known poses whose triangulated points show them off. The points are evidence even where too
@@ -437,8 +443,11 @@ class Trainer:
 
     def _lrs(self, f: float) -> dict[str, float]:
         c = self.cfg
-        return {"means": self.lr_means(f), "scales": c.lr_scales, "quats": c.lr_quats,
-                "opacities": c.lr_opacities, "sh0": c.lr_sh0, "shN": c.lr_shN}
+        k = 1.0
+        if c.lr_anneal_from < 1.0 and f > c.lr_anneal_from:
+            k = c.lr_anneal_to ** ((f - c.lr_anneal_from) / (1.0 - c.lr_anneal_from))
+        return {"means": self.lr_means(f), "scales": k * c.lr_scales, "quats": k * c.lr_quats,
+                "opacities": k * c.lr_opacities, "sh0": k * c.lr_sh0, "shN": k * c.lr_shN}
 
     def state(self) -> dict[str, Any]:
         return {"params": {k: v.detach().cpu() for k, v in self.params.items()}, "opt": self.opt.state_dict(),
@@ -447,7 +456,8 @@ class Trainer:
                 "grad_cnt": self.grad_cnt, "resets_done": self.resets_done, "cpu_seconds": self.cpu_seconds,
                 "config": self.cfg.to_dict(),
                 "sh_degree": self.sh_degree(self.frac()), "bg": self.bg_name, "budget": self.budget,
-                "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "compaction": self.compaction,
+                "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "sh_rows": self.sh_rows,
+                "compaction": self.compaction,
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
                 "view_loss": self.view_loss, "version": 1}
 
@@ -468,6 +478,7 @@ class Trainer:
         self.growth = dict(st.get("growth", self.growth))
         self.refine = tuple(st["refine"]) if st.get("refine") else None
         self.sh_cap = st.get("sh_cap")
+        self.sh_rows = st.get("sh_rows")
         self.compaction = st.get("compaction")
         self.sh_pruning = st.get("sh_pruning")
         self.resumed_from = self.step
@@ -484,6 +495,8 @@ class Trainer:
     @torch.no_grad()
     def densify(self, f: float) -> None:
         cfg = self.cfg
+        if self.sh_rows is not None:  # sparse SH keeps its rows first: the count no longer changes
+            return
         p = self.params
         n = self.n
         avg = self.grad_acc / self.grad_cnt.clamp_min(1)
@@ -778,7 +791,7 @@ class Trainer:
         `scale`, the resolution the model was judged at, before the refinement that recovers most of it). The
         count is the budget from here on."""
         c = self.cfg
-        if c.compact_db <= 0 or not self.eval_cams or not c.compact_keep:
+        if c.compact_db <= 0 or not self.eval_cams or not c.compact_keep or self.sh_rows is not None:
             return
         t0 = time.perf_counter()
         with self.timer("compact"):
@@ -815,17 +828,27 @@ class Trainer:
         deg = self.sh_degree(self.frac())
         if deg == 0 or not self.eval_cams:
             return
+        sparse = self.cfg.sh_sparse_share > 0
         with self.timer("sh_prune"):
             # the evaluation at this step (the loop's last) already measured the full degree
             last = self.curve[-1] if self.curve else None
             full = last["psnr"] if last and last["step"] == self.step else self.subset_psnr(deg)
             keep, cost = deg, 0.0
-            for d in range(deg - 1, -1, -1):
+            # sparse: all the bands or none (they then cost bytes only where they are kept)
+            for d in ([0] if sparse else range(deg - 1, -1, -1)):
                 loss = full - self.subset_psnr(d)
                 if loss >= self.cfg.sh_prune_db:
                     break
                 keep, cost = d, loss
         self.sh_pruning = {"from": deg, "to": keep, "cost_db": round(cost, 4), "bar_db": self.cfg.sh_prune_db}
+        if sparse and keep > 0:
+            t0 = time.perf_counter()
+            with self.timer("sh_prune"):
+                self.sh_pruning.update(self._sparsify_sh(full))
+            self.elapsed += time.perf_counter() - t0  # training work (a contribution pass), as compaction's
+            if not self.sh_rows:  # no gaussian has any view-dependent energy: the bands go
+                keep, self.sh_rows = 0, None
+                self.sh_pruning["to"] = 0
         self.sh_cap = keep  # a band the schedule has not switched on yet stays off: it was not judged
         k = (keep + 1) ** 2 - 1
         if self.params["shN"].shape[1] == k:
@@ -836,6 +859,25 @@ class Trainer:
         self.opt.m["shN"] = self.opt.m["shN"][:, :k].contiguous()
         self.opt.v["shN"] = self.opt.v["shN"][:, :k].contiguous()
         self.sh_cap = keep
+
+    @torch.no_grad()
+    def _sparsify_sh(self, full_psnr: float) -> dict[str, Any]:
+        """Keeps the SH bands on the fewest gaussians that hold sh_sparse_share of the view-dependent colour's
+        energy; the others become view-independent (their coefficients and moments zero, their gradients
+        zeroed every step). The kept rows are moved first, so the exports write their bands for them alone."""
+        with torch.enable_grad():  # the weights are a backward pass (prune_sh runs without grad)
+            weight = self.contributions(self.res_scale(self.frac()))
+        rows = sparse_sh_rows(weight, self.params["shN"].detach().cpu(), self.cfg.sh_sparse_share)
+        rest = torch.ones(self.n, dtype=torch.bool)
+        rest[rows] = False
+        self._keep_rows(torch.cat([rows, torch.nonzero(rest).squeeze(1)]))
+        m = len(rows)
+        for t in (self.params["shN"], self.opt.m["shN"], self.opt.v["shN"]):
+            t[m:] = 0.0
+        self.sh_rows = m
+        sparse_psnr = self.subset_psnr()
+        return {"mode": "sparse", "share": self.cfg.sh_sparse_share, "rows": m, "of": self.n,
+                "sparse_cost_db": round(full_psnr - sparse_psnr, 4)}
 
     def _plateau(self, f: float) -> bool:
         c = self.cfg
@@ -866,7 +908,7 @@ class Trainer:
             cam, gt = cams[i], imgs[i].to(self.dev)
             camt = CamT.from_camera(cam, self.dev)
             bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
-            self.opt.lrs["means"] = self.lr_means(f)
+            self.opt.lrs.update(self._lrs(f))
         deg = self.sh_degree(f)
         rp, dpose = self.poses.moved(i, p) if self.poses is not None else (p, None)
         image, info = render(rp, camt, self.backend, bg, deg, timer=tm)
@@ -896,6 +938,8 @@ class Trainer:
                 self.grad_acc += torch.where(vis, g, 0.0).cpu()
                 self.grad_cnt += vis.cpu()
         with tm("optimizer"):
+            if self.sh_rows is not None and p["shN"].grad is not None:
+                p["shN"].grad[self.sh_rows:] = 0.0  # view-independent rows stay so
             self.opt.step()
             if dpose is not None:
                 self.poses.step(i, dpose.grad, 0.1 ** f)
@@ -913,7 +957,7 @@ class Trainer:
             "psnr": None, "ssim": None, "views": [], "n_views": 0}
         eval_s = time.perf_counter() - t0
         try:
-            sizes = gexport.export_all(out, model_arrays(self.params), scene)
+            sizes = gexport.export_all(out, model_arrays(self.params, self.sh_rows), scene)
         except Exception as e:  # pragma: no cover
             raise PipelineError("EXPORT_FAILED", f"export failed: {e}") from e
         train_cams = self.views.cams
@@ -980,6 +1024,19 @@ class Trainer:
         write_json(out / "eval" / "metrics.json", metrics)
         self.ctx.progress(1.0, "done", step=self.step, psnr=ev["psnr"], n_gaussians=self.n)
         return metrics
+
+
+def sparse_sh_rows(weight: torch.Tensor, shN: torch.Tensor, share: float) -> torch.Tensor:
+    """The fewest gaussians whose view-dependent energy (blending weight × |SH coefficients|²: the squared
+    colour the bands add, summed over the pixels a gaussian covers) reaches `share` of the total, largest
+    first. The bands are zero-mean over the sphere, so each one dropped leaves its least-squares flat colour."""
+    e = weight.clamp_min(0) * shN.reshape(len(shN), -1).pow(2).sum(1)
+    order = torch.argsort(e, descending=True)
+    c = torch.cumsum(e[order].double(), 0)
+    if len(c) == 0 or c[-1] <= 0:
+        return order[:0]
+    m = int(torch.searchsorted(c, share * c[-1]).item()) + 1
+    return order[: min(m, len(order))]
 
 
 def grow_stat(info: dict[str, Any], cam: Camera) -> torch.Tensor | None:
