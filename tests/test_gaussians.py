@@ -672,7 +672,7 @@ def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tm
     from worker.gaussians.trainer import Trainer, model_arrays
 
     scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
-    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.02, "sh_sparse_share": 0.95, "sh_up_fracs": (0.0, 0.0, 0.0)})
+    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.02, "sh_sparse_shares": (1.0, 0.5), "sh_up_fracs": (0.0, 0.0, 0.0)})
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr.fresh()
     n = tr.n
@@ -682,18 +682,22 @@ def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tm
         tr.params["shN"].zero_()
         tr.params["shN"][: n // 3] = torch.randn(n // 3, 15, 3, generator=g) * 0.5  # a third view-dependent
         marked = tr.params["means"][: n // 3].clone()
-    tr.eval_gt = [torch.from_numpy(tr.render_np(c, 3)) for c in tr.eval_cams]
+    # held-out views that show the view dependence (plus a little noise, so PSNR is finite)
+    tr.eval_gt = [torch.from_numpy(tr.render_np(c, 3)) + 0.01 * torch.randn(c.height, c.width, 3, generator=g)
+                  for c in tr.eval_cams]
     dense = X.write_ply(tmp_path / "dense.ply", model_arrays(tr.params))
     tr.prune_sh()
     sp = tr.sh_pruning
     assert sp["mode"] == "sparse" and sp["to"] == 3 and tr.sh_degree(1.0) == 3
+    # the smallest share is tried first: half the energy costs the held-out views more than the bar; all of it
+    # is (about) the view-dependent third, under the bar
+    assert sp["tried_db"]["0.5"] >= 0.02 and sp["share"] == 1.0 and sp["sparse_cost_db"] < 0.02
     m = tr.sh_rows
     assert sp["rows"] == m and 0 < m <= n // 3 and tr.n == n  # only gaussians with bands can need them
     # the rows kept come first and are the view-dependent ones; the rest carry no bands, nor moments
     kept = tr.params["means"][:m]
     assert bool((kept[:, None, :] == marked[None]).all(-1).any(1).all())
     assert float(tr.params["shN"][m:].abs().max()) == 0.0 and float(tr.opt.m["shN"][m:].abs().max()) == 0.0
-    assert sp["sparse_cost_db"] < 0.5
     # training on keeps them view-independent while the kept bands go on learning
     before = tr.params["shN"][:m].detach().clone()
     tr.train_step(0.95)

@@ -48,14 +48,16 @@ class GaussiansConfig:
     # after training, drop the top SH bands while the held-out subset loses < sh_prune_db (0 = keep them all):
     # view-dependent colour is kept only where the scene shows it
     sh_prune_db: float = 0.0
-    # where in a refinement window the bands are pruned (the schedule's fraction): the rest of the window tunes
-    # the bands kept (1.0 = after training, nothing tuned); a run without refinement prunes after training
+    # where in the schedule (a refinement window's, else the run's) the bands are pruned, once growth is over:
+    # the rest tunes the bands kept (1.0 = after training, nothing tuned)
     sh_prune_at: float = 1.0
-    # > 0: where the pruning keeps bands, keep them per gaussian: on the fewest gaussians that hold this share of
-    # the view-dependent colour's energy (Σ blending weight × |SH coefficients|², over the training views), the
-    # rest view-independent (splat.ply then carries their coefficients in an `sh_rest` element for those rows
-    # only). Fox: 30 % of the gaussians held 81 % of the energy and 80 % of what the bands were worth held out
-    sh_sparse_share: float = 0.0
+    # non-empty: where the pruning keeps the bands, keep them per gaussian, on the fewest gaussians that hold
+    # a share of the view-dependent colour's energy (Σ blending weight × |SH coefficients|², over the training
+    # views): the shares are tried smallest first, and the first whose held-out loss is under sh_prune_db is
+    # kept (none: every gaussian keeps them). The rest are view-independent; splat.ply then carries the bands
+    # in an `sh_rest` element for those rows only. Fox: 30 % of the gaussians held 81 % of the energy and 80 %
+    # of what the bands were worth on the test views; lego needs more (0.8 cost it 0.33 dB held out)
+    sh_sparse_shares: tuple[float, ...] = ()
     # a scene without points (known poses): "triangulate" them from the poses (worker/sfm/triangulate.py) and
     # start there; "random": init_random points inside the cameras' frustums (also the fallback when
     # triangulation finds too few)
@@ -153,13 +155,13 @@ PRESETS: dict[str, GaussiansConfig] = {
     # paying it drops the least-contributing gaussians worth < 0.5 dB held-out and refines at full resolution
     # for a third of the time growth took (a count that hit the ceiling trains on at full resolution to a
     # plateau); the SH bands are kept where they are worth 0.05 dB held-out, and then only on the gaussians that
-    # hold 80 % of the view-dependent energy, decided at 0.8 of refinement so that its rest tunes the bands
-    # kept; from half the schedule the learning rates anneal to 0.1×; max_seconds is a cap, under half of
+    # hold the smallest share of the view-dependent energy (80, 90, 95 or 98 %) that loses < 0.05 dB held out,
+    # decided at 0.8 of refinement (of the run without one) so that the rest tunes the bands kept; from half the schedule the learning rates anneal to 0.1×; max_seconds is a cap, under half of
     # quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_share=0.8, sh_prune_at=0.8, lr_anneal_from=0.5,
+        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8, lr_anneal_from=0.5,
         lr_anneal_to=0.1, eval_from="train", judge_res="train",
         full_res_after_growth=True, compact_db=0.5, eval_before_densify=True,
         init_random=10_000, early_stop=True,

@@ -335,7 +335,7 @@ class Trainer:
         self.eval_views = Views(self.eval_cams, scene.background, 1.0)  # the held-out views at lower scales
         self.refine: tuple[float, float, float] | None = None  # (start seconds, start frac, end seconds)
         self.sh_cap: int | None = None  # SH degree kept after pruning
-        # sparse SH (sh_sparse_share): only the first sh_rows gaussians carry bands above 0; the rest stay zero
+        # sparse SH (sh_sparse_shares): only the first sh_rows gaussians carry bands above 0; the rest stay zero
         self.sh_rows: int | None = None
         self.sh_pruning: dict[str, Any] | None = None
         self.compaction: dict[str, Any] | None = None
@@ -645,7 +645,8 @@ class Trainer:
                     "refined" if self.refine is not None else "budget"
                 break
             ctx.check_cancel()
-            if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at and self.refine is not None \
+            if cfg.sh_prune_db > 0 and self.sh_pruning is None and f >= cfg.sh_prune_at \
+                    and (self.refine is not None or f >= cfg.densify_until_frac) \
                     and self.sh_degree(f) >= self.sh_degree(1.0):
                 self.prune_sh()  # every band is on and trained; the rest of the schedule tunes the kept ones
             if self.elapsed >= next_eval and self._at_eval_phase(f):
@@ -828,7 +829,7 @@ class Trainer:
         deg = self.sh_degree(self.frac())
         if deg == 0 or not self.eval_cams:
             return
-        sparse = self.cfg.sh_sparse_share > 0
+        sparse = bool(self.cfg.sh_sparse_shares)
         with self.timer("sh_prune"):
             # the evaluation at this step (the loop's last) already measured the full degree
             last = self.curve[-1] if self.curve else None
@@ -846,7 +847,7 @@ class Trainer:
             with self.timer("sh_prune"):
                 self.sh_pruning.update(self._sparsify_sh(full))
             self.elapsed += time.perf_counter() - t0  # training work (a contribution pass), as compaction's
-            if not self.sh_rows:  # no gaussian has any view-dependent energy: the bands go
+            if self.sh_rows == 0:  # no gaussian has any view-dependent energy: the bands go
                 keep, self.sh_rows = 0, None
                 self.sh_pruning["to"] = 0
         self.sh_cap = keep  # a band the schedule has not switched on yet stays off: it was not judged
@@ -862,12 +863,29 @@ class Trainer:
 
     @torch.no_grad()
     def _sparsify_sh(self, full_psnr: float) -> dict[str, Any]:
-        """Keeps the SH bands on the fewest gaussians that hold sh_sparse_share of the view-dependent colour's
-        energy; the others become view-independent (their coefficients and moments zero, their gradients
-        zeroed every step). The kept rows are moved first, so the exports write their bands for them alone."""
+        """Keeps the SH bands on the fewest gaussians that hold a share of the view-dependent colour's energy,
+        the smallest of sh_sparse_shares that loses < sh_prune_db held out; the others become view-independent
+        (coefficients and moments zero, gradients zeroed every step). The kept rows are moved first, so the
+        exports write the bands for them alone. No share passing: every gaussian keeps its bands."""
         with torch.enable_grad():  # the weights are a backward pass (prune_sh runs without grad)
             weight = self.contributions(self.res_scale(self.frac()))
-        rows = sparse_sh_rows(weight, self.params["shN"].detach().cpu(), self.cfg.sh_sparse_share)
+        shN = self.params["shN"]
+        dense = shN.detach().clone()
+        tried: dict[str, float] = {}
+        rows = None
+        for share in sorted(self.cfg.sh_sparse_shares):
+            r = sparse_sh_rows(weight, dense.cpu(), share)
+            off = torch.ones(self.n, dtype=torch.bool)
+            off[r] = False
+            shN[off.to(shN.device)] = 0.0
+            loss = full_psnr - self.subset_psnr()
+            shN.copy_(dense)
+            tried[str(share)] = round(loss, 4)
+            if loss < self.cfg.sh_prune_db:
+                rows, kept = r, share
+                break
+        if rows is None:
+            return {"mode": "dense", "tried_db": tried}
         rest = torch.ones(self.n, dtype=torch.bool)
         rest[rows] = False
         self._keep_rows(torch.cat([rows, torch.nonzero(rest).squeeze(1)]))
@@ -875,9 +893,8 @@ class Trainer:
         for t in (self.params["shN"], self.opt.m["shN"], self.opt.v["shN"]):
             t[m:] = 0.0
         self.sh_rows = m
-        sparse_psnr = self.subset_psnr()
-        return {"mode": "sparse", "share": self.cfg.sh_sparse_share, "rows": m, "of": self.n,
-                "sparse_cost_db": round(full_psnr - sparse_psnr, 4)}
+        return {"mode": "sparse", "share": kept, "rows": m, "of": self.n, "tried_db": tried,
+                "sparse_cost_db": tried[str(kept)]}
 
     def _plateau(self, f: float) -> bool:
         c = self.cfg
