@@ -725,6 +725,21 @@ def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tm
     assert tr2.sh_pruning["to"] == 0 and tr2.sh_rows is None and tr2.params["shN"].shape[1] == 0
 
 
+def test_learning_rates_anneal_only_inside_a_refinement_window(tmp_path, datasets):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
+    cfg = make_config("auto", {**FAST, "lr_anneal_from": 0.5, "lr_anneal_to": 0.1})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    # a run training on to a plateau has no known end: its rates stay
+    assert tr._lrs(0.9)["opacities"] == cfg.lr_opacities and tr._lrs(0.9)["shN"] == cfg.lr_shN
+    tr.refine = (10.0, 0.2, 20.0)
+    assert tr._lrs(0.5)["sh0"] == cfg.lr_sh0  # from lr_anneal_from ...
+    assert tr._lrs(0.75)["scales"] == pytest.approx(cfg.lr_scales * 0.1 ** 0.5)
+    assert tr._lrs(1.0)["quats"] == pytest.approx(cfg.lr_quats * 0.1)  # ... to lr_anneal_to at the window's end
+    assert tr._lrs(1.0)["means"] == tr.lr_means(1.0)  # the positions follow their own decay
+
+
 def test_compaction_drops_what_the_views_do_not_see_and_keeps_what_they_need(tmp_path, datasets, ext):
     from worker.gaussians.backends import SH_C0
     from worker.gaussians.trainer import Trainer

@@ -89,9 +89,9 @@ class GaussiansConfig:
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0
     lr_means: float = 1.6e-4  # × scene extent, decays ×0.01 over the budget
-    # from lr_anneal_from (the schedule's fraction) every other learning rate decays geometrically to
-    # lr_anneal_to × its own by the end (1.0 = constant): the last steps then average over the views instead of
-    # fitting the last few seen (view-dependent colour follows them most)
+    # in a refinement window, from lr_anneal_from (the schedule's fraction) every other learning rate decays
+    # geometrically to lr_anneal_to × its own by the window's end (1.0 = constant): the last steps then average
+    # over the views instead of fitting the last few seen (view-dependent colour follows them most)
     lr_anneal_from: float = 1.0
     lr_anneal_to: float = 1.0
     lr_scales: float = 5e-3
@@ -156,13 +156,14 @@ PRESETS: dict[str, GaussiansConfig] = {
     # for a third of the time growth took (a count that hit the ceiling trains on at full resolution to a
     # plateau); the SH bands are kept where they are worth 0.05 dB held-out, and then only on the gaussians that
     # hold the smallest share of the view-dependent energy (80, 90, 95 or 98 %) that loses < 0.05 dB held out,
-    # decided at 0.8 of refinement (of the run without one) so that the rest tunes the bands kept; from half the schedule the learning rates anneal to 0.1×; max_seconds is a cap, under half of
-    # quality's
+    # decided at 0.8 of refinement (of the run without one) so that the rest tunes the bands kept; in a
+    # refinement window the learning rates anneal to 0.1× from half the schedule; max_seconds is a cap, under
+    # half of quality's
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
         budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8, lr_anneal_from=0.5,
-        lr_anneal_to=0.1, eval_from="train", judge_res="train",
+        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
+        lr_anneal_from=0.5, lr_anneal_to=0.1, eval_from="train", judge_res="train",
         full_res_after_growth=True, compact_db=0.5, eval_before_densify=True,
         init_random=10_000, early_stop=True,
         plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,

@@ -444,7 +444,9 @@ class Trainer:
     def _lrs(self, f: float) -> dict[str, float]:
         c = self.cfg
         k = 1.0
-        if c.lr_anneal_from < 1.0 and f > c.lr_anneal_from:
+        # only inside a refinement window, whose end is known: a run that trains on to a plateau has none, and
+        # annealing toward the cap flattened lego's curve until the plateau rule stopped it 0.2 dB short
+        if c.lr_anneal_from < 1.0 and f > c.lr_anneal_from and self.refine is not None:
             k = c.lr_anneal_to ** ((f - c.lr_anneal_from) / (1.0 - c.lr_anneal_from))
         return {"means": self.lr_means(f), "scales": k * c.lr_scales, "quats": k * c.lr_quats,
                 "opacities": k * c.lr_opacities, "sh0": k * c.lr_sh0, "shN": k * c.lr_shN}
