@@ -615,7 +615,8 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     from worker.gaussians.trainer import Trainer
 
     scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
-    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.1, "sh_up_fracs": (0.0, 0.0, 0.0)})
+    # band by band (auto's own rule is all or none, then per gaussian: the sparse test below)
+    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.1, "sh_up_fracs": (0.0, 0.0, 0.0), "sh_sparse_shares": ()})
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr.fresh()
     with torch.no_grad():
@@ -627,7 +628,8 @@ def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, dat
     assert tr.sh_pruning["to"] == 3 and tr.params["shN"].shape[1] == 15 and tr.sh_cap == 3
     # judged where the schedule had one band on, a kept band caps the degree: the bands after it were never
     # judged, so they never switch on (a run once ended at SH 3 with bands 2 and 3 unjudged)
-    early = Trainer(scene, tmp_path / "early", make_config("auto", {**FAST, "sh_up_fracs": (0.0, 0.5, 0.5)}),
+    early = Trainer(scene, tmp_path / "early", make_config("auto", {**FAST, "sh_up_fracs": (0.0, 0.5, 0.5),
+                                                                    "sh_sparse_shares": ()}),
                     StageContext(out_dir=tmp_path / "early"))
     early.fresh()
     with torch.no_grad():
@@ -672,7 +674,8 @@ def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tm
     from worker.gaussians.trainer import Trainer, model_arrays
 
     scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
-    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.02, "sh_sparse_shares": (1.0, 0.5), "sh_up_fracs": (0.0, 0.0, 0.0)})
+    cfg = make_config("auto", {**FAST, "sh_prune_db": 0.02, "sh_sparse_shares": (1.0, 0.5),
+                               "sh_up_fracs": (0.0, 0.0, 0.0)})
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr.fresh()
     n = tr.n
@@ -697,11 +700,11 @@ def test_sparse_sh_keeps_the_bands_on_the_gaussians_that_show_view_dependence(tm
     # the rows kept come first and are the view-dependent ones; the rest carry no bands, nor moments
     kept = tr.params["means"][:m]
     assert bool((kept[:, None, :] == marked[None]).all(-1).any(1).all())
-    assert float(tr.params["shN"][m:].abs().max()) == 0.0 and float(tr.opt.m["shN"][m:].abs().max()) == 0.0
+    assert float(tr.params["shN"][m:].detach().abs().max()) == 0.0 and float(tr.opt.m["shN"][m:].abs().max()) == 0.0
     # training on keeps them view-independent while the kept bands go on learning
     before = tr.params["shN"][:m].detach().clone()
     tr.train_step(0.95)
-    assert float(tr.params["shN"][m:].abs().max()) == 0.0
+    assert float(tr.params["shN"][m:].detach().abs().max()) == 0.0
     assert not torch.equal(tr.params["shN"][:m].detach(), before)
     assert tr.state()["sh_rows"] == m
     tr.densify(0.1)  # the count is fixed once the rows are ordered

@@ -445,7 +445,7 @@ class Trainer:
         c = self.cfg
         k = 1.0
         # only inside a refinement window, whose end is known: a run that trains on to a plateau has none, and
-        # annealing toward the cap flattened lego's curve until the plateau rule stopped it 0.2 dB short
+        # annealing toward the cap flattened lego's curve until the plateau rule stopped it (33.13 dB against 33.56)
         if c.lr_anneal_from < 1.0 and f > c.lr_anneal_from and self.refine is not None:
             k = c.lr_anneal_to ** ((f - c.lr_anneal_from) / (1.0 - c.lr_anneal_from))
         return {"means": self.lr_means(f), "scales": k * c.lr_scales, "quats": k * c.lr_quats,

@@ -79,8 +79,9 @@ def main() -> None:
     torch.set_num_threads(free_cores())
     ctx = StageContext(out_dir=run, threads=free_cores(), seed=0, resume=True, scene_cache=src.parent / "sfm-cache")
     split = "test" if "lego" in ds else "every-8th"
-    reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", "auto", {"sh_prune_db": 0, "export_mesh": False},
-                                   split, sfm_cache=src.parent / "sfm-cache"), ctx)
+    opts = {"sh_prune_db": 0, "export_mesh": False}
+    reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", "auto", opts, split,
+                                   sfm_cache=src.parent / "sfm-cache"), ctx)
 
 
 if __name__ == "__main__":
