@@ -24,6 +24,12 @@ describe("why training stopped and how big the model grew", () => {
       sh_pruning: { from: 3, to: 1, cost_db: 0.06 } });
     expect(pruned).toContain("refined until 262 s");
     expect(pruned).toContain("SH degree 3 → 1");
+    const sparse = growthNote({ sizing, growth: { stopped: "psnr", n: 76695, gain_db: 0.12 },
+      sh_pruning: { from: 3, to: 3, cost_db: 0, mode: "sparse", share: 0.8, rows: 18036, of: 76676,
+        sparse_cost_db: 0.0318 } });
+    expect(sparse).toContain("SH degree 3 on 18,036 of 76,676 gaussians (80 % of the view-dependent colour; "
+      + "dropping them elsewhere cost 0.03 dB held-out)");
+    expect(sparse).not.toContain("→");
     expect(stopReason({ stopped_because: "refined" })).toContain("refinement");
     const tri = growthNote({ sizing, growth: { stopped: "schedule" }, init: { from: "triangulated", points: 8466 } });
     expect(tri).toMatch(/^started from 8,466 points triangulated from the known poses; grew on schedule/);

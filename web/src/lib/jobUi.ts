@@ -55,11 +55,17 @@ export function growthNote(m: Record<string, unknown>): string | null {
   // a scene with SfM points that auto sized by its pixels instead: say what the points alone would have given
   const over = sz.by_points ? `, more than the SfM points' ${sz.by_points.toLocaleString("en-US")}` : "";
   const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from}${over})`;
-  const sh = m.sh_pruning as { from?: number; to?: number; cost_db?: number } | undefined;
+  const sh = m.sh_pruning as { from?: number; to?: number; cost_db?: number; mode?: string; share?: number;
+    rows?: number; of?: number; sparse_cost_db?: number } | undefined;
   const refine = g.refine_until ? `; refined until ${Math.round(g.refine_until)} s` : "";
-  const bands = sh && sh.to !== undefined && sh.to < (sh.from ?? 0)
-    ? `; SH degree ${sh.from} → ${sh.to} (the dropped bands cost ${sh.cost_db?.toFixed(2)} dB held-out)`
-    : "";
+  // sparse SH: the bands stay on the gaussians that hold most of the view-dependent colour, the rest are flat
+  const bands = sh?.mode === "sparse" && sh.rows !== undefined && sh.of
+    ? `; SH degree ${sh.to} on ${sh.rows.toLocaleString("en-US")} of ${sh.of.toLocaleString("en-US")} gaussians `
+      + `(${Math.round((sh.share ?? 0) * 100)} % of the view-dependent colour; dropping them elsewhere cost `
+      + `${sh.sparse_cost_db?.toFixed(2)} dB held-out)`
+    : sh && sh.to !== undefined && sh.to < (sh.from ?? 0)
+      ? `; SH degree ${sh.from} → ${sh.to} (the dropped bands cost ${sh.cost_db?.toFixed(2)} dB held-out)`
+      : "";
   const init = m.init as { from?: string; points?: number } | undefined;
   const start = init?.from === "triangulated"
     ? `started from ${init.points?.toLocaleString("en-US")} points triangulated from the known poses; `

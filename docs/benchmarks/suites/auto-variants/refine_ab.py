@@ -4,7 +4,9 @@ A whole `auto` run cannot rank such changes: where growth freezes moves from run
 143, 174, 198, 208, 230 and 259 s), and the final PSNR with it (±0.3 dB). So stage 1 trains `auto` once and
 keeps its checkpoint at the start of refinement (and, with --precompact, the state just before compaction); each
 branch resumes from that copy with its own options. Resumed with the same options, or with another view
-order, branches agree within 0.01 dB on fox (docs/benchmarks/suites/README.md, session 14).
+order, branches agree within 0.01 dB on fox's SH 0-1 models (docs/benchmarks/suites/README.md, session 14);
+with the SH bands kept, another view order moved a branch by up to 0.16 dB (session 15), so run two orders
+(RESEED) there.
 
     python refine_ab.py OUT DATASET freeze                  # stage 1 (OUT/freeze.pt; --precompact: also
                                                             #   OUT/precompact.pt), trained on to its end
