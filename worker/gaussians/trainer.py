@@ -849,9 +849,6 @@ class Trainer:
             with self.timer("sh_prune"):
                 self.sh_pruning.update(self._sparsify_sh(full))
             self.elapsed += time.perf_counter() - t0  # training work (a contribution pass), as compaction's
-            if self.sh_rows == 0:  # no gaussian has any view-dependent energy: the bands go
-                keep, self.sh_rows = 0, None
-                self.sh_pruning["to"] = 0
         self.sh_cap = keep  # a band the schedule has not switched on yet stays off: it was not judged
         k = (keep + 1) ** 2 - 1
         if self.params["shN"].shape[1] == k:
