@@ -6,8 +6,8 @@
 - ``cuda``: gsplat (imported lazily; not installed on CPU machines).
 
 ``render(params, cam, backend, ...)`` returns the H×W×3 image and an info dict with what densification needs:
-``visible`` (bool [N]), ``means2d`` (the tensor whose grad is the screen-space gradient, or None) and
-``absgrad`` (filled after backward on the cpu backend).
+``visible`` (bool [N]) and ``means2d`` (the tensor whose grad is the screen-space gradient, or None; the cpu
+backend's fused path fills ``stats["means2d_grad"]`` after backward instead).
 """
 
 from __future__ import annotations
@@ -165,11 +165,10 @@ class _NativeRaster(torch.autograd.Function):
         means2d, conics, colors, opacities, extents, background, offsets, ids, final_t, last = ctx.saved_tensors
         w, h = ctx.size
         t0 = time.perf_counter()
-        g_m, g_c, g_col, g_o, g_bg, g_abs = _ext.load().rasterize_backward(
+        g_m, g_c, g_col, g_o, g_bg = _ext.load().rasterize_backward(
             means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), extents, background.detach(),
             offsets, ids, final_t, last, grad_image, w, h)
         if ctx.stats is not None:
-            ctx.stats["absgrad"] = g_abs
             ctx.stats["raster_bwd_s"] = time.perf_counter() - t0
         return g_m, g_c, g_col, g_o, g_bg, None, None, None, None, None
 
@@ -212,7 +211,7 @@ class _FusedRender(torch.autograd.Function):
         cam_args = ctx.cam_args
         w, h = cam_args[5], cam_args[6]
         t0 = time.perf_counter()
-        g_m, g_c, g_col, g_o, g_bg, g_abs = ext.rasterize_backward(
+        g_m, g_c, g_col, g_o, g_bg = ext.rasterize_backward(
             m2, conics, colors, opac, extents, background.detach(), offsets, ids, final_t, last,
             grad_image.contiguous(), w, h)
         t1 = time.perf_counter()
@@ -223,7 +222,6 @@ class _FusedRender(torch.autograd.Function):
         st["raster_bwd_s"] = t1 - t0
         st["project_bwd_s"] = time.perf_counter() - t1
         st["means2d_grad"] = g_m
-        st["absgrad"] = g_abs
         return gP, gQ, gS, gO, gS0, gSN, g_bg, None, None, None
 
 
@@ -293,7 +291,7 @@ def _render_gsplat(params, cam: CamT, background, sh_degree):
     colors, alphas, meta = gsplat.rasterization(
         params["means"], params["quats"], torch.exp(params["scales"]), torch.sigmoid(params["opacities"]), sh,
         cam.viewmat.to(dev)[None], K[None], cam.width, cam.height, sh_degree=sh_degree,
-        backgrounds=background.to(dev)[None], absgrad=True, packed=False)
+        backgrounds=background.to(dev)[None], packed=False)
     means2d = meta["means2d"]
     if means2d.requires_grad:
         means2d.retain_grad()

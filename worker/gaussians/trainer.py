@@ -866,8 +866,10 @@ class Trainer:
         the smallest of sh_sparse_shares that loses < sh_prune_db held out; the others become view-independent
         (coefficients and moments zero, gradients zeroed every step). The kept rows are moved first, so the
         exports write the bands for them alone. No share passing: every gaussian keeps its bands."""
-        with torch.enable_grad():  # the weights are a backward pass (prune_sh runs without grad)
-            weight = self.contributions(self.res_scale(self.frac()))
+        # the weights are a backward pass (prune_sh runs without grad), at half resolution at most: a ranking
+        # needs no full-resolution pass, which on fox took 7 s of a 100 s refinement window (24 views)
+        with torch.enable_grad():
+            weight = self.contributions(self._floor_scale(min(self.res_scale(self.frac()), 0.5)))
         shN = self.params["shN"]
         dense = shN.detach().clone()
         tried: dict[str, float] = {}

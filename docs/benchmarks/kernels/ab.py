@@ -95,7 +95,8 @@ def main() -> None:
         print(json.dumps(rows[-1]))
     for j in range(1, len(mods)):
         (ia, ga), (ib, gb) = first[0], first[j]
-        diff = [float((x - y).abs().max() / (x.abs().max() + 1e-12)) for x, y in zip(ga, gb, strict=True)]
+        k = min(len(ga), len(gb))  # the outputs both revisions return (the absgrad statistic was dropped)
+        diff = [float((x - y).abs().max() / (x.abs().max() + 1e-12)) for x, y in zip(ga[:k], gb[:k], strict=True)]
         print(json.dumps({"vs": str(roots[j]), "image_max_abs_diff": float((ia - ib).abs().max()),
                           "grad_max_rel_diff": max(diff)}))
 

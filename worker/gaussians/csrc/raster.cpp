@@ -360,8 +360,9 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   return {image, final_t, last, bins.offsets, bins.ids, times};
 }
 
-// Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3],
-// and the per-gaussian sum over pixels of |dL/dmean2d| (AbsGS-style densification statistic) [N].
+// Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3]. (AbsGS's per-pixel
+// |dL/dmean2d| sum was computed here too and never used: growth ranked by it lost on fox (session 14), and
+// dropping it took 5-14 % off this pass.)
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                               torch::Tensor opacities, torch::Tensor extents,
                                               torch::Tensor background, torch::Tensor offsets, torch::Tensor ids,
@@ -374,7 +375,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int64_t n = means2d.size(0);
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int ntiles = tiles_x * tiles_y;
-  constexpr int NG = 10;  // mx, my, a, b, c, o, r, g, b, |dmean|
+  constexpr int NG = 9;  // mx, my, a, b, c, o, r, g, b
   const int nthreads = std::max(1, threads());
   std::vector<float> buf(static_cast<size_t>(nthreads) * n * NG, 0.f);
   std::vector<double> gbg(static_cast<size_t>(nthreads) * 3, 0.0);
@@ -434,7 +435,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
         const v8f kf = splat(static_cast<float>(k - s));
         v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
-            s_g = s_mx, s_bb = s_mx, s_abs = s_mx;
+            s_g = s_mx, s_bb = s_mx;
         const v8f zero = splat(0.f);
         for (int row = r0; row <= r1; ++row) {
           const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
@@ -466,7 +467,6 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             s_o += live ? ex * dl_dalpha : zero;
             const v8f gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
             s_mx += gmx; s_my += gmy;
-            s_abs += vabs(gmx) + vabs(gmy);
             s_a += -0.5f * dpow * dx * dx;
             s_b += -dpow * dx * dy;
             s_c += -0.5f * dpow * dy * dy;
@@ -477,7 +477,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         std::memcpy(&acc, out, sizeof(acc));
         acc += hsum8(s_mx, s_my, s_a, s_b, s_c, s_o, s_r, s_g);
         std::memcpy(out, &acc, sizeof(acc));
-        out[8] += hsum(s_bb); out[9] += hsum(s_abs);
+        out[8] += hsum(s_bb);
       }
     }
   }
@@ -485,12 +485,10 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   auto g_conics = torch::empty({n, 3}, torch::kFloat32);
   auto g_colors = torch::empty({n, 3}, torch::kFloat32);
   auto g_opac = torch::empty({n}, torch::kFloat32);
-  auto g_abs = torch::empty({n}, torch::kFloat32);
   float* gm = g_means.data_ptr<float>();
   float* gc = g_conics.data_ptr<float>();
   float* gcol = g_colors.data_ptr<float>();
   float* go = g_opac.data_ptr<float>();
-  float* ga = g_abs.data_ptr<float>();
 #pragma omp parallel for schedule(dynamic, 4096) num_threads(nthreads)
   for (int64_t i = 0; i < n; ++i) {
     float acc[NG] = {0};
@@ -502,12 +500,11 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
     gc[3 * i] = acc[2]; gc[3 * i + 1] = acc[3]; gc[3 * i + 2] = acc[4];
     go[i] = acc[5];
     gcol[3 * i] = acc[6]; gcol[3 * i + 1] = acc[7]; gcol[3 * i + 2] = acc[8];
-    ga[i] = acc[9];
   }
   auto g_bg = torch::zeros({3}, torch::kFloat32);
   for (int t = 0; t < nthreads; ++t)
     for (int ch = 0; ch < 3; ++ch) g_bg.data_ptr<float>()[ch] += static_cast<float>(gbg[3 * t + ch]);
-  return {g_means, g_conics, g_colors, g_opac, g_bg, g_abs};
+  return {g_means, g_conics, g_colors, g_opac, g_bg};
 }
 
 int64_t num_threads() { return threads(); }

@@ -13,6 +13,11 @@ with the SH bands kept, another view order moved a branch by up to 0.16 dB (sess
     python refine_ab.py OUT DATASET NAME '{"sh_prune_db": 0.1}'   # a branch from OUT/freeze.pt
     CKPT=precompact.pt python refine_ab.py OUT DATASET NAME '{}'  # a branch from before compaction
     RESEED=7 python refine_ab.py OUT DATASET NAME '{}'            # the same, another view order
+    SNAPS=1 python refine_ab.py OUT DATASET freeze          # stage 1, also OUT/snap-SSSS.pt after each
+                                                            #   evaluation while the count grows
+    CKPT=snap-0141.pt FREEZE_UNTIL=270 python refine_ab.py OUT DATASET NAME '{}'   # freeze that snapshot
+                                                            #   now (compaction as the rule does) and refine
+                                                            #   to 270 s of training in all
     python refine_ab.py OUT --summary                       # OUT/refine-ab.json from the finished branches
 
 Options the checkpoint already fixed are set again where a branch names them: `refine_frac` (the window's
@@ -59,6 +64,16 @@ def _stage1(T, out: Path, precompact: bool) -> None:
 
     T.Trainer.compact = compact_keeping_state
     T.Trainer._start_refine = start_refine_keeping_checkpoint
+    if os.environ.get("SNAPS"):  # the state after every held-out evaluation while the count grows
+        eval_subset = T.Trainer.eval_subset
+
+        def eval_subset_keeping_state(self):
+            r = eval_subset(self)
+            if not self.growth["stopped"] and self.step > 0:
+                torch.save(self.state(), out / f"snap-{round(self.elapsed):04d}.pt")
+            return r
+
+        T.Trainer.eval_subset = eval_subset_keeping_state
 
 
 def _branch(T, opts: dict) -> None:
@@ -73,6 +88,22 @@ def _branch(T, opts: dict) -> None:
             self.pyrng, self.perm = random.Random(int(os.environ["RESEED"])), []
 
     T.Trainer.load = load_for_branch
+    if os.environ.get("FREEZE_UNTIL"):  # a snapshot from growth: freeze it now, as the rule would, and refine
+        until = float(os.environ["FREEZE_UNTIL"])  # to this many seconds of training in all
+        train_step = T.Trainer.train_step
+
+        def train_step_freezing_first(self, f):
+            if not self.growth["stopped"]:
+                cur = self.curve[-1]
+                self.budget = self.n
+                self.growth.update(stopped="psnr", n=self.n, t=cur["t"], forced=True)
+                self.compact(cur.get("judge_scale", 1.0))
+                self.refine = (self.elapsed, f, until)
+                self.growth["refine_until"] = until
+                f = self.frac()
+            train_step(self, f)
+
+        T.Trainer.train_step = train_step_freezing_first
 
 
 def summary(out: Path) -> None:
