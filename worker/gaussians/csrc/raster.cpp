@@ -178,7 +178,6 @@ static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4
 static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
 static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
-static inline v8f vabs(v8f a) { return (v8f)((v8i)a & splati(0x7fffffff)); }
 
 // The lane sums of eight vectors, as one vector: {sum a, sum b, ..., sum h}. Ten one-vector sums were ~80
 // instructions a gaussian-tile pair in the backward pass; this is nine for eight of them.
