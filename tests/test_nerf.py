@@ -150,6 +150,34 @@ def test_open_renderer(trained):
     assert 0 <= img.min() and img.max() <= 1
 
 
+def test_heldout_subset_reads_the_same_pixels_of_the_full_render(trained):
+    """The curve's PSNR comes from a fixed pixel subset of each held-out view: the same pixels on every call,
+    rendered exactly as in the full view, so it is that view's PSNR estimated from fewer rays."""
+    from worker.evaluate import psnr
+    from worker.nerf import trainer as tr
+    from worker.scene import load_image
+
+    scene, out, _ = trained
+    model, _ = tr.load_model(out)
+    cams = scene.test[:2]
+    held = tr.HeldOut(cams, scene.background, 500, seed=3)
+    again = tr.HeldOut(cams, scene.background, 500, seed=3)
+    full = [torch.from_numpy(model.render(c)).reshape(-1, 3) for c in cams]
+    for pix, pix2, gt, img, c in zip(held.pix, again.pix, held.gt, full, cams, strict=True):
+        assert pix is not None and len(pix) == 500 and len(set(pix.tolist())) == 500
+        assert torch.equal(pix, pix2)
+        ref = torch.from_numpy(load_image(c, scene.background, (c.width, c.height))).reshape(-1, 3)
+        assert torch.equal(gt, ref[pix])
+        assert torch.allclose(torch.from_numpy(model.render_pixels(c, pix)), img[pix], atol=1e-5)
+    want = np.mean([psnr(img[p], g) for img, p, g in zip(full, held.pix, held.gt, strict=True)])
+    assert held.psnr(model) == pytest.approx(want, abs=1e-3)
+    whole = tr.HeldOut(cams, scene.background, 0, seed=3)  # 0: every pixel
+    assert whole.pix == [None, None]
+    assert whole.psnr(model) == pytest.approx(
+        np.mean([psnr(img, torch.from_numpy(load_image(c, scene.background, (c.width, c.height))).reshape(-1, 3))
+                 for img, c in zip(full, cams, strict=True)]), abs=1e-3)
+
+
 class _CancelAfter(StageContext):
     def __init__(self, n: int, **kw):
         super().__init__(**kw)

@@ -16,7 +16,7 @@ def test_hash_encode_forward_and_backward_match_torch():
     assert any((r + 1) ** 3 > offs[i + 1] - offs[i] for i, r in enumerate(res))
     assert any((r + 1) ** 3 <= offs[i + 1] - offs[i] for i, r in enumerate(res))
     table = (torch.randn(offs[-1], 2) * 0.1).requires_grad_()
-    x = torch.rand(4000, 3)
+    x = torch.rand(4003, 3)  # not a multiple of the kernel's 8-point blocks
     x[:10] = torch.tensor([0.0, 1.0, 0.5])  # cube faces
     a = kernels.hash_encode_torch(x, table, offs, res)
     b = kernels.hash_encode_native(x, table, torch.tensor(offs), torch.tensor(res))
@@ -91,7 +91,7 @@ def test_composite_infer_carries_state_like_one_pass():
 @pytest.mark.parametrize("E,H,G,layers", [(32, 64, 16, 2), (16, 32, 8, 2), (32, 64, 16, 1)])
 def test_fused_mlp_matches_torch(E, H, G, layers):
     torch.manual_seed(0)
-    N = 1000  # not a multiple of the block size
+    N = 1003  # not a multiple of the 64-row blocks, the last one not of the 4-row tiles
     enc = (torch.randn(N, E) * 0.5).requires_grad_()
     dirs = torch.nn.functional.normalize(torch.randn(N, 3), dim=1)
     sh = sh_encode(dirs)

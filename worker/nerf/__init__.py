@@ -57,7 +57,10 @@ class NerfConfig:
     # where the early-stop views come from: "test" (a subset of the test views) or "train" (~10 % of the
     # training views, at most eval_views, held out of training: worker/scene.py hold_out_validation)
     eval_from: str = "test"
-    eval_scale: float = 0.5
+    eval_scale: float = 1.0
+    # pixels of each held-out view the curve and early stop render (a fixed random subset; 0 = all): the
+    # estimate of the view's PSNR at full resolution for a fraction of its rays
+    eval_pixels: int = 1 << 14
     eval_max_views: int = 0  # 0: all test views in the final evaluation
     checkpoint_every_seconds: float = 60.0
     min_psnr: float = 0.0

@@ -19,7 +19,7 @@ from worker.errors import Canceled, PipelineError, Warning_
 from worker.evaluate import evaluate_views, psnr
 from worker.nerf import kernels
 from worker.nerf.field import NerfField
-from worker.nerf.render import OccupancyGrid, render_image, render_rays_train
+from worker.nerf.render import OccupancyGrid, camera_rays, render_image, render_rays_infer, render_rays_train
 from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 CKPT = "ckpt.pt"
@@ -64,6 +64,15 @@ class Model:
     def render(self, cam: Camera) -> np.ndarray:
         with torch.no_grad():
             return render_image(self.field, cam, self.grid, self.dt, self.bg.detach(), self.device)
+
+    def render_pixels(self, cam: Camera, pix: torch.Tensor | None) -> np.ndarray:
+        """Colours [P,3] of the pixel indices pix (row-major; None = all)."""
+        if pix is None:
+            return self.render(cam).reshape(-1, 3)
+        with torch.no_grad():
+            o, d = camera_rays(cam, self.device, pix.to(self.device))
+            rgb, _ = render_rays_infer(self.field, o, d, self.grid, self.dt, self.bg.detach())
+        return rgb.clamp(0, 1).cpu().numpy().astype(np.float32)
 
 
 def _bg(scene: Scene) -> tuple[float, float, float] | None:
@@ -137,22 +146,46 @@ class _Data:
         return rgb + self.transparency[idx].float() * bg
 
 
-def _eval_subset(scene: Scene, cfg) -> list[Camera]:
+class HeldOut:
+    """The held-out views the curve and the early stop read, each through a fixed random subset of its pixels
+    (eval_pixels; 0 = all): the same pixels every time, so evaluations compare like with like, and their PSNR
+    estimates the full view's at a fraction of its rays (fox: 4 views at half resolution took ~30 s an
+    evaluation on 2 cores, more than the training between two of them)."""
+
+    def __init__(self, cams: list[Camera], background: str | None, pixels: int, seed: int):
+        self.cams = cams
+        self.pix: list[torch.Tensor | None] = []
+        self.gt: list[torch.Tensor] = []
+        g = torch.Generator().manual_seed(seed)
+        for c in cams:
+            gt = torch.from_numpy(load_image(c, background, (c.width, c.height))).reshape(-1, 3)
+            n = c.width * c.height
+            pix = torch.randperm(n, generator=g)[:pixels].sort().values if 0 < pixels < n else None
+            self.pix.append(pix)
+            self.gt.append(gt[pix] if pix is not None else gt)
+
+    def __iter__(self):
+        return iter(self.cams)
+
+    def __len__(self) -> int:
+        return len(self.cams)
+
+    def psnr(self, model: Model) -> float:
+        vals = [psnr(torch.from_numpy(model.render_pixels(c, pix)), gt)
+                for c, pix, gt in zip(self.cams, self.pix, self.gt, strict=True)]
+        return float(np.mean(vals)) if vals else float("nan")
+
+
+def _eval_subset(scene: Scene, cfg) -> HeldOut:
     test = scene.val or scene.test or scene.train
-    if not test:
-        return []
-    n = max(1, min(cfg.eval_views, len(test)))
-    pick = [test[round(i * (len(test) - 1) / max(1, n - 1))] for i in range(n)] if n > 1 else [test[0]]
-    return [c.scaled(cfg.eval_scale) if cfg.eval_scale != 1 else c for c in pick]
+    n = max(1, min(cfg.eval_views, len(test))) if test else 0
+    pick = [test[round(i * (len(test) - 1) / max(1, n - 1))] for i in range(n)] if n > 1 else test[:n]
+    cams = [c.scaled(cfg.eval_scale) if cfg.eval_scale != 1 else c for c in pick]
+    return HeldOut(cams, scene.background, cfg.eval_pixels, cfg.seed)
 
 
-def _heldout_psnr(model: Model, cams: list[Camera], background: str | None) -> float:
-    vals = []
-    for c in cams:
-        img = model.render(c)
-        gt = load_image(c, background, (c.width, c.height))
-        vals.append(psnr(torch.from_numpy(img), torch.from_numpy(gt)))
-    return float(np.mean(vals)) if vals else float("nan")
+def _heldout_psnr(model: Model, held: HeldOut, background: str | None) -> float:
+    return held.psnr(model)
 
 
 _BUDGET_KEYS = {"max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views", "export_onnx",

@@ -7,19 +7,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace {
 
-constexpr uint64_t P1 = 1ull, P2 = 2654435761ull, P3 = 805459861ull;
-
-inline int64_t corner_index(int64_t x, int64_t y, int64_t z, int64_t res1, int64_t size, bool hashed,
-                            uint64_t mask) {
-  if (!hashed) return x + y * res1 + z * res1 * res1;
-  const uint64_t h = (uint64_t)x * P1 + (uint64_t)y * P2 + (uint64_t)z * P3;
-  // same as h % size for a power-of-two size (the hashed levels), without a 64-bit division
-  return (int64_t)(mask ? (h & mask) : (h % (uint64_t)size));
-}
+constexpr uint64_t P2 = 2654435761ull, P3 = 805459861ull;  // x's prime is 1
 
 struct Level {
   float res;
@@ -41,59 +34,101 @@ std::vector<Level> levels_of(const torch::Tensor& offsets, const torch::Tensor& 
     v.size = off[l + 1] - off[l];
     v.hashed = v.res1 * v.res1 * v.res1 > v.size;
     v.mask = (v.size & (v.size - 1)) == 0 ? (uint64_t)(v.size - 1) : 0;
+    TORCH_CHECK(!v.hashed || v.mask, "a hashed level's size is a power of two");
     L.push_back(v);
   }
   return L;
 }
 
-// Trilinear corner weights and indices of one point on one level.
-inline void corners(const float* p, const Level& lv, int64_t idx[8], float w[8]) {
-  int64_t i0[3];
-  float fr[3];
+// The corners of HB points on one level at once, in 32-bit vector lanes (GCC vector extensions: AVX2 where
+// the build has it, SSE pairs elsewhere). A scalar 64-bit loop per point bounded the encoder at ~4 M points/s
+// even with the table inside L2: the arithmetic, not the memory. Exact: a hashed level's size is a power of
+// two, so the low 32 bits of the 64-bit hash are its index, and the table's rows fit in 32 bits.
+constexpr int HB = 8;
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+typedef uint32_t v8u __attribute__((vector_size(32)));
+typedef float v2f __attribute__((vector_size(8)));
+struct BlockCorners {
+  v8u idx[8];
+  v8f w[8];
+};
+
+inline void block_corners(const v8f xs[3], const Level& lv, BlockCorners& bc) {
+  v8u i0[3];
+  v8f fr[3], om[3];
+  const v8i top = (v8i){} + (int32_t)(lv.ires - 1);
   for (int d = 0; d < 3; ++d) {
-    float x = std::min(std::max(p[d], 0.0f), 1.0f);
-    float pos = x * lv.res;
-    int64_t fi = (int64_t)std::floor(pos);
-    if (fi > lv.ires - 1) fi = lv.ires - 1;
-    if (fi < 0) fi = 0;
-    i0[d] = fi;
-    fr[d] = pos - (float)fi;
+    v8f x = xs[d];
+    x = x < 0.0f ? 0.0f : x;
+    x = x > 1.0f ? 1.0f : x;
+    const v8f pos = x * lv.res;
+    v8i fi = __builtin_convertvector(pos, v8i);  // pos >= 0: truncation is floor
+    fi = fi > top ? top : fi;
+    fi = fi < 0 ? 0 : fi;
+    i0[d] = (v8u)fi;
+    fr[d] = pos - __builtin_convertvector(fi, v8f);
+    om[d] = 1.0f - fr[d];
   }
+  const uint32_t off = (uint32_t)lv.offset, mask = (uint32_t)lv.mask, r1 = (uint32_t)lv.res1;
+  const uint32_t r2 = r1 * r1;
   for (int c = 0; c < 8; ++c) {
-    const int dx = c & 1, dy = (c >> 1) & 1, dz = (c >> 2) & 1;
-    const float wx = dx ? fr[0] : 1.0f - fr[0];
-    const float wy = dy ? fr[1] : 1.0f - fr[1];
-    const float wz = dz ? fr[2] : 1.0f - fr[2];
-    w[c] = wx * wy * wz;
-    idx[c] = lv.offset + corner_index(i0[0] + dx, i0[1] + dy, i0[2] + dz, lv.res1, lv.size, lv.hashed, lv.mask);
+    const uint32_t dx = c & 1, dy = (c >> 1) & 1, dz = (c >> 2) & 1;
+    const v8u cx = i0[0] + dx, cy = i0[1] + dy, cz = i0[2] + dz;
+    if (lv.hashed)
+      bc.idx[c] = off + ((cx + cy * (uint32_t)P2 + cz * (uint32_t)P3) & mask);
+    else
+      bc.idx[c] = off + cx + cy * r1 + cz * r2;
+    bc.w[c] = (dx ? fr[0] : om[0]) * (dy ? fr[1] : om[1]) * (dz ? fr[2] : om[2]);
   }
+}
+
+inline void load_block(const float* px, int64_t n0, int64_t N, v8f xs[3]) {
+  for (int j = 0; j < HB; ++j)
+    for (int d = 0; d < 3; ++d) xs[d][j] = n0 + j < N ? px[3 * (n0 + j) + d] : 0.0f;
 }
 
 }  // namespace
 
 // x [N,3] in [0,1]; table [M,2]; offsets [L+1]; res [L] -> features [N, L*2]
+// Blocks of HB points; the next level's corners are computed and prefetched while this level's are
+// gathered (the fine levels are hashed over tables larger than the caches: a miss per corner otherwise).
 torch::Tensor hash_encode_fwd(torch::Tensor x, torch::Tensor table, torch::Tensor offsets, torch::Tensor res) {
   TORCH_CHECK(x.is_contiguous() && table.is_contiguous(), "contiguous inputs");
   TORCH_CHECK(table.size(1) == 2, "2 features per level");
+  TORCH_CHECK(table.size(0) < (int64_t(1) << 31), "table rows fit in 31 bits");
   const auto L = levels_of(offsets, res);
   const int64_t N = x.size(0), nl = (int64_t)L.size();
   auto out = torch::empty({N, nl * 2}, x.options());
   const float* px = x.data_ptr<float>();
   const float* tb = table.data_ptr<float>();
   float* po = out.data_ptr<float>();
+  const int64_t nblocks = (N + HB - 1) / HB;
 #pragma omp parallel for schedule(static)
-  for (int64_t n = 0; n < N; ++n) {
-    int64_t idx[8];
-    float w[8];
+  for (int64_t b = 0; b < nblocks; ++b) {
+    const int64_t n0 = b * HB;
+    const int nb = (int)std::min<int64_t>(HB, N - n0);
+    v8f xs[3];
+    load_block(px, n0, N, xs);
+    BlockCorners bc[2];
+    if (nl > 0) block_corners(xs, L[0], bc[0]);
     for (int64_t l = 0; l < nl; ++l) {
-      corners(px + 3 * n, L[l], idx, w);
-      float f0 = 0.f, f1 = 0.f;
-      for (int c = 0; c < 8; ++c) {
-        f0 += w[c] * tb[2 * idx[c]];
-        f1 += w[c] * tb[2 * idx[c] + 1];
+      const BlockCorners& cur = bc[l & 1];
+      if (l + 1 < nl) {
+        BlockCorners& nxt = bc[(l + 1) & 1];
+        block_corners(xs, L[l + 1], nxt);
+        for (int c = 0; c < 8; c += 2)  // corners c and c+1 differ in x only: mostly one cache line
+          for (int j = 0; j < nb; ++j) __builtin_prefetch(tb + 2 * (size_t)nxt.idx[c][j]);
       }
-      po[n * nl * 2 + 2 * l] = f0;
-      po[n * nl * 2 + 2 * l + 1] = f1;
+      for (int j = 0; j < nb; ++j) {
+        v2f f = {0.f, 0.f};
+        for (int c = 0; c < 8; ++c) {
+          v2f t;
+          std::memcpy(&t, tb + 2 * (size_t)cur.idx[c][j], sizeof t);
+          f += cur.w[c][j] * t;
+        }
+        std::memcpy(po + (n0 + j) * nl * 2 + 2 * l, &f, sizeof f);
+      }
     }
   }
   return out;
@@ -104,23 +139,43 @@ torch::Tensor hash_encode_fwd(torch::Tensor x, torch::Tensor table, torch::Tenso
 torch::Tensor hash_encode_bwd(torch::Tensor x, torch::Tensor grad_out, int64_t table_rows, torch::Tensor offsets,
                               torch::Tensor res) {
   TORCH_CHECK(x.is_contiguous() && grad_out.is_contiguous(), "contiguous inputs");
+  TORCH_CHECK(table_rows < (int64_t(1) << 31), "table rows fit in 31 bits");
   const auto L = levels_of(offsets, res);
   const int64_t N = x.size(0), nl = (int64_t)L.size();
   auto grad = torch::zeros({table_rows, 2}, x.options());
   const float* px = x.data_ptr<float>();
   const float* pg = grad_out.data_ptr<float>();
   float* gt = grad.data_ptr<float>();
+  const int64_t nblocks = (N + HB - 1) / HB;
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t l = 0; l < nl; ++l) {
-    int64_t idx[8];
-    float w[8];
-    for (int64_t n = 0; n < N; ++n) {
-      const float g0 = pg[n * nl * 2 + 2 * l], g1 = pg[n * nl * 2 + 2 * l + 1];
-      if (g0 == 0.f && g1 == 0.f) continue;
-      corners(px + 3 * n, L[l], idx, w);
-      for (int c = 0; c < 8; ++c) {
-        gt[2 * idx[c]] += w[c] * g0;
-        gt[2 * idx[c] + 1] += w[c] * g1;
+    // blocks of HB points; the next block's corners are computed and prefetched while this one scatters
+    BlockCorners bc[2];
+    v8f xs[3];
+    if (nblocks > 0) {
+      load_block(px, 0, N, xs);
+      block_corners(xs, L[l], bc[0]);
+    }
+    for (int64_t b = 0; b < nblocks; ++b) {
+      const BlockCorners& cur = bc[b & 1];
+      if (b + 1 < nblocks) {
+        BlockCorners& nxt = bc[(b + 1) & 1];
+        load_block(px, (b + 1) * HB, N, xs);
+        block_corners(xs, L[l], nxt);
+        for (int c = 0; c < 8; c += 2)
+          for (int j = 0; j < HB; ++j) __builtin_prefetch(gt + 2 * (size_t)nxt.idx[c][j], 1);
+      }
+      const int64_t n0 = b * HB;
+      const int nb = (int)std::min<int64_t>(HB, N - n0);
+      for (int j = 0; j < nb; ++j) {
+        const int64_t n = n0 + j;
+        const float g0 = pg[n * nl * 2 + 2 * l], g1 = pg[n * nl * 2 + 2 * l + 1];
+        if (g0 == 0.f && g1 == 0.f) continue;
+        for (int c = 0; c < 8; ++c) {
+          float* t = gt + 2 * (size_t)cur.idx[c][j];
+          t[0] += cur.w[c][j] * g0;
+          t[1] += cur.w[c][j] * g1;
+        }
       }
     }
   }
@@ -348,6 +403,41 @@ inline void mm_t(const float* __restrict x, int B, int K, const float* __restric
   }
 }
 
+// The same product for J a multiple of 8, register-tiled: 4 rows × 16 columns of accumulators (8 vectors),
+// each k loads two weight vectors and broadcasts 4 inputs (mm_t<64> kept 2 × 64 accumulators, more than the
+// 16 AVX2 registers, and ran at ~10 % of the FMA peak).
+template <int J>
+inline void mm_tiled(const float* __restrict x, int B, int K, const float* __restrict Wt, float* __restrict y,
+                     bool relu) {
+  static_assert(J % 8 == 0, "J a multiple of 8");
+  constexpr int JC = J % 16 == 0 ? 16 : 8;
+  constexpr int NV = JC / 8;
+  int b = 0;
+  for (; b + 3 < B; b += 4) {
+    const float* x0 = x + (int64_t)b * K;
+    for (int jc = 0; jc < J; jc += JC) {
+      v8f acc[4][NV];
+      for (int r = 0; r < 4; ++r)
+        for (int v = 0; v < NV; ++v) acc[r][v] = (v8f){};
+      for (int k = 0; k < K; ++k) {
+        v8f w[NV];
+        for (int v = 0; v < NV; ++v) std::memcpy(&w[v], Wt + (int64_t)k * J + jc + 8 * v, sizeof(v8f));
+        for (int r = 0; r < 4; ++r) {
+          const float xv = x0[(int64_t)r * K + k];
+          for (int v = 0; v < NV; ++v) acc[r][v] += xv * w[v];
+        }
+      }
+      for (int r = 0; r < 4; ++r)
+        for (int v = 0; v < NV; ++v) {
+          v8f a = acc[r][v];
+          if (relu) a = a > 0.f ? a : 0.f;
+          std::memcpy(y + (int64_t)(b + r) * J + jc + 8 * v, &a, sizeof(v8f));
+        }
+    }
+  }
+  if (b < B) mm_t<J>(x + (int64_t)b * K, B - b, K, Wt, y + (int64_t)b * J, relu);
+}
+
 inline void mm_generic(const float* __restrict x, int B, int K, const float* __restrict Wt, int J,
                        float* __restrict y, bool relu) {
   for (int b = 0; b < B; ++b) {
@@ -367,12 +457,12 @@ inline void mm_generic(const float* __restrict x, int B, int K, const float* __r
 inline void mm(const float* x, int B, int K, const float* Wt, int J, float* y, bool relu) {
   switch (J) {
     case 3: return mm_t<3>(x, B, K, Wt, y, relu);
-    case 8: return mm_t<8>(x, B, K, Wt, y, relu);
-    case 16: return mm_t<16>(x, B, K, Wt, y, relu);
-    case 24: return mm_t<24>(x, B, K, Wt, y, relu);
-    case 32: return mm_t<32>(x, B, K, Wt, y, relu);
-    case 48: return mm_t<48>(x, B, K, Wt, y, relu);
-    case 64: return mm_t<64>(x, B, K, Wt, y, relu);
+    case 8: return mm_tiled<8>(x, B, K, Wt, y, relu);
+    case 16: return mm_tiled<16>(x, B, K, Wt, y, relu);
+    case 24: return mm_tiled<24>(x, B, K, Wt, y, relu);
+    case 32: return mm_tiled<32>(x, B, K, Wt, y, relu);
+    case 48: return mm_tiled<48>(x, B, K, Wt, y, relu);
+    case 64: return mm_tiled<64>(x, B, K, Wt, y, relu);
     default: return mm_generic(x, B, K, Wt, J, y, relu);
   }
 }
@@ -393,6 +483,31 @@ inline void mm_w_t(const float* __restrict dy, const float* __restrict x, int B,
   }
 }
 
+// The same for J a multiple of 4 and K of 8, register-tiled: 4 rows of dW × 16 (or 8) columns, each b loads
+// the x vectors once for the 4 rows (mm_w_t reloaded a whole x row per row of dW).
+template <int K>
+inline void mm_w_tiled(const float* __restrict dy, const float* __restrict x, int B, int J, float* __restrict dW) {
+  static_assert(K % 8 == 0, "K a multiple of 8");
+  constexpr int KC = K % 16 == 0 ? 16 : 8;
+  constexpr int NV = KC / 8;
+  for (int j = 0; j < J; j += 4)
+    for (int kc = 0; kc < K; kc += KC) {
+      v8f acc[4][NV];
+      for (int r = 0; r < 4; ++r)
+        for (int v = 0; v < NV; ++v) std::memcpy(&acc[r][v], dW + (int64_t)(j + r) * K + kc + 8 * v, sizeof(v8f));
+      for (int b = 0; b < B; ++b) {
+        v8f xv[NV];
+        for (int v = 0; v < NV; ++v) std::memcpy(&xv[v], x + (int64_t)b * K + kc + 8 * v, sizeof(v8f));
+        for (int r = 0; r < 4; ++r) {
+          const float g = dy[(int64_t)b * J + j + r];
+          for (int v = 0; v < NV; ++v) acc[r][v] += g * xv[v];
+        }
+      }
+      for (int r = 0; r < 4; ++r)
+        for (int v = 0; v < NV; ++v) std::memcpy(dW + (int64_t)(j + r) * K + kc + 8 * v, &acc[r][v], sizeof(v8f));
+    }
+}
+
 inline void mm_w_generic(const float* __restrict dy, const float* __restrict x, int B, int J, int K,
                          float* __restrict dW) {
   for (int b = 0; b < B; ++b) {
@@ -406,6 +521,14 @@ inline void mm_w_generic(const float* __restrict dy, const float* __restrict x, 
 }
 
 inline void mm_w(const float* dy, const float* x, int B, int J, int K, float* dW) {
+  if (J % 4 == 0) switch (K) {
+    case 16: return mm_w_tiled<16>(dy, x, B, J, dW);
+    case 24: return mm_w_tiled<24>(dy, x, B, J, dW);
+    case 32: return mm_w_tiled<32>(dy, x, B, J, dW);
+    case 48: return mm_w_tiled<48>(dy, x, B, J, dW);
+    case 64: return mm_w_tiled<64>(dy, x, B, J, dW);
+    default: break;
+  }
   switch (K) {
     case 16: return mm_w_t<16>(dy, x, B, J, dW);
     case 24: return mm_w_t<24>(dy, x, B, J, dW);
