@@ -294,6 +294,60 @@ def test_colmap_sparse_model_is_undistorted_to_pinhole(tmp_path):
     assert np.allclose(C_model, C_back, atol=1e-6 * max(1.0, np.abs(C_model).max()))
 
 
+def _fox_transforms(tmp_path: Path, n: int = 8, **extra) -> Path:
+    meta = json.loads((D / "ngp_fox" / "transforms.json").read_text())
+    for f in meta["frames"]:
+        f["file_path"] = str(D / "ngp_fox" / f["file_path"])
+    meta["frames"] = meta["frames"][:n]
+    meta.update(extra)
+    (tmp_path / "fox").mkdir()
+    (tmp_path / "fox" / "transforms.json").write_text(json.dumps(meta))
+    return tmp_path / "fox"
+
+
+def test_transforms_with_lens_distortion_are_undistorted_to_pinhole(tmp_path):
+    """Instant-NGP's k1, k2, p1, p2 (fox's lens moves its edge pixels ~4 px) are undone at ingest: each pixel
+    of the pinhole copy holds what the lens imaged along that pixel's ray."""
+    import cv2
+
+    folder = _fox_transforms(tmp_path)
+    meta = json.loads((folder / "transforms.json").read_text())
+    res = ingest(folder, tmp_path / "work", IngestConfig(), ctx_for(tmp_path))
+    s = res.known_poses
+    assert res.kind == "transforms" and len(s.cameras) == 8
+    k1, k2, p1, p2 = (meta[k] for k in ("k1", "k2", "p1", "p2"))
+    for c in s.cameras[:2]:
+        assert c.distortion is None and Path(c.image_path).is_relative_to(tmp_path / "work")
+        assert (c.width, c.height) != (540, 960)  # the empty border is cropped
+        und = cv2.imread(c.image_path).astype(np.float64)
+        src = cv2.imread(str(D / "ngp_fox" / "images" / c.name)).astype(np.float64)
+        rng = np.random.default_rng(0)
+        u = rng.uniform(20, c.width - 20, 200)
+        v = rng.uniform(20, c.height - 20, 200)
+        x, y = (u - c.cx) / c.fx, (v - c.cy) / c.fy  # the pixel's ray, then OpenCV's lens model forwards
+        r2 = x * x + y * y
+        rad = 1 + k1 * r2 + k2 * r2 * r2
+        xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        us, vs = xd * meta["fl_x"] + meta["cx"], yd * meta["fl_y"] + meta["cy"]
+
+        def at(img, uu, vv):  # bilinear, pixel centres at +0.5
+            out = cv2.remap(img.astype(np.float32), (uu - 0.5).astype(np.float32)[None],
+                            (vv - 0.5).astype(np.float32)[None], cv2.INTER_LINEAR)
+            return out[0].astype(np.float64)
+
+        lensed = np.abs(at(und, u, v) - at(src, us, vs)).mean()
+        pinhole = np.abs(at(und, u, v) - at(src, u - c.cx + meta["cx"], v - c.cy + meta["cy"])).mean()
+        assert lensed < 4.0 and lensed < 0.5 * pinhole, (lensed, pinhole)
+
+
+def test_transforms_with_a_fisheye_lens_are_refused(tmp_path):
+    folder = _fox_transforms(tmp_path, is_fisheye=True)
+    with pytest.raises(PipelineError) as e:
+        ingest(folder, tmp_path / "work", IngestConfig(), ctx_for(tmp_path))
+    assert e.value.code == "CAMERA_MODEL_UNSUPPORTED"
+
+
 def test_pose_file_given_as_poses_option(tmp_path):
     meta = _lego_transforms(tmp_path, n=12)
     pf = tmp_path / "poses" / "my_cameras.json"

@@ -31,6 +31,9 @@ class Camera:
     c2w: list[list[float]]  # 4×4, OpenCV axes, normalised frame
     split: str = "train"
     mask_path: str | None = None
+    # OpenCV lens distortion of the image on disk: [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]. Ingest undistorts
+    # such images to pinhole ones (worker/ingest/poses.py); the engines only ever see None
+    distortion: list[float] | None = None
 
     @property
     def c2w_np(self) -> np.ndarray:
@@ -44,7 +47,7 @@ class Camera:
         w, h = max(1, round(self.width * factor)), max(1, round(self.height * factor))
         sx, sy = w / self.width, h / self.height
         return Camera(self.name, self.image_path, w, h, self.fx * sx, self.fy * sy, self.cx * sx,
-                      self.cy * sy, self.c2w, self.split, self.mask_path)
+                      self.cy * sy, self.c2w, self.split, self.mask_path, self.distortion)
 
 
 @dataclass
@@ -182,13 +185,30 @@ def load_transforms(folder: Path, eval_split: str = "test") -> Scene:
             cy = frame.get("cy", meta.get("cy", (mh or h) / 2)) * sy
             c2w = np.asarray(frame["transform_matrix"], dtype=np.float64) @ _GL_TO_CV
             cams.append(Camera(path.name, str(path), w, h, float(fl_x) * sx, float(fl_y) * sy, float(cx),
-                               float(cy), c2w.tolist(), split))
+                               float(cy), c2w.tolist(), split, distortion=_distortion(frame, meta)))
     if eval_split == "every-8th":
         for i, c in enumerate(cams):
             c.split = "test" if i % 8 == 0 else "train"
     rgba = _has_alpha(cams[0].image_path)
     scene = Scene(cameras=cams, background="white" if rgba else None, source="transforms")
     return normalise(scene)
+
+
+def _distortion(frame: dict, meta: dict) -> list[float] | None:
+    """Instant-NGP's lens terms (a frame's own, else the file's) as OpenCV [k1, k2, p1, p2(, k3)]; None when
+    all are zero. Fisheye lenses are refused: CAMERA_MODEL_UNSUPPORTED."""
+    from worker.errors import PipelineError
+
+    def get(k: str) -> float:
+        return float(frame.get(k, meta.get(k, 0.0)) or 0.0)
+
+    model = str(frame.get("camera_model", meta.get("camera_model", ""))).upper()
+    if frame.get("is_fisheye", meta.get("is_fisheye", False)) or "FISHEYE" in model or get("k4"):
+        raise PipelineError("CAMERA_MODEL_UNSUPPORTED", "The pose file describes a fisheye lens.")
+    d = [get("k1"), get("k2"), get("p1"), get("p2")]
+    if get("k3"):
+        d.append(get("k3"))
+    return d if any(d) else None
 
 
 def _has_alpha(path: str) -> bool:

@@ -64,7 +64,7 @@ def ingest_known_poses(poses: Path, images_root: Path, work_dir: Path, config: A
     kind, where = det
     ctx.progress(0.1, f"reading {kind} poses")
     if kind == "transforms":
-        scene = _load_transforms(where, config)
+        scene = _undistort_transforms(_load_transforms(where, config), work_dir, ctx)
     else:
         scene = _load_colmap(where, images_root, work_dir, ctx)
     from worker.sfm.model import validate_scene
@@ -124,6 +124,53 @@ def _load_transforms(where: Path, config: Any):
         raise PipelineError("POSES_INVALID", f"An image named in the pose file is missing: {e}") from e
     except (KeyError, TypeError, ValueError, IndexError) as e:
         raise PipelineError("POSES_INVALID", f"The pose file is malformed ({type(e).__name__}: {e}).") from e
+
+
+def _undistort_transforms(scene, work_dir: Path, ctx: StageContext):
+    """Cameras with lens distortion (Instant-NGP's k1, k2, p1, p2, k3) -> pinhole cameras over undistorted
+    PNGs in work_dir/undistorted, as for a COLMAP model (pycolmap's undistorted camera, which crops the border
+    the lens leaves empty). Fox's lens moves its edge pixels ~4 px: trained as pinhole, no view agreed with
+    another there."""
+    import pycolmap
+
+    from worker.context import free_cores
+    from worker.sfm.model import undistort_file, undistort_maps
+
+    todo = [c for c in scene.cameras if c.distortion]
+    if not todo:
+        return scene
+    ctx.progress(0.3, f"undistorting {len(todo)} images to pinhole")
+    out = Path(work_dir) / "undistorted"
+    if out.exists():
+        shutil.rmtree(out)
+    maps: dict[tuple, tuple] = {}
+    jobs = []
+    for c in todo:
+        model = "OPENCV" if len(c.distortion) == 4 else "FULL_OPENCV"
+        extra = [] if model == "OPENCV" else [0.0, 0.0, 0.0]  # k4..k6 of the rational model
+        params = [c.fx, c.fy, c.cx, c.cy, *c.distortion, *extra]
+        key = (c.width, c.height, *params)
+        if key not in maps:
+            maps[key] = undistort_maps(pycolmap.Camera(model=model, width=c.width, height=c.height, params=params))
+        und, mx, my = maps[key]
+        dst = out / (Path(c.name).stem + ".png")
+        jobs.append((Path(c.image_path), dst, mx, my, False))
+        if c.mask_path:
+            mdst = out / "masks" / (Path(c.name).stem + ".png")
+            jobs.append((Path(c.mask_path), mdst, mx, my, True))
+            c.mask_path = str(mdst)
+        fx, fy, cx, cy = (float(v) for v in und.params[:4])
+        c.width, c.height, c.fx, c.fy, c.cx, c.cy = int(und.width), int(und.height), fx, fy, cx, cy
+        c.image_path, c.distortion = str(dst), None
+    from concurrent.futures import ThreadPoolExecutor
+
+    try:
+        with ThreadPoolExecutor(max(1, max(ctx.threads, free_cores()))) as pool:
+            for _ in pool.map(lambda j: undistort_file(*j), jobs):
+                ctx.check_cancel()
+    except FileNotFoundError as e:
+        raise PipelineError("POSES_INVALID", f"An image named in the pose file is missing: {e}") from e
+    return scene
 
 
 def _load_colmap(model_dir: Path, images_root: Path, work_dir: Path, ctx: StageContext):
