@@ -27,6 +27,8 @@ def lego_scene(c: httpx.Client, datasets) -> str:
     assert c.post(f"/api/v1/scenes/{scene['id']}/images", files=files).json()["accepted"] == N_IMAGES
     bad = c.post(f"/api/v1/scenes/{scene['id']}/poses", json={"frames": [{"file_path": "x"}]})
     assert bad.status_code == 422 and bad.json()["code"] == "POSES_INVALID"
+    fisheye = c.post(f"/api/v1/scenes/{scene['id']}/poses", json={**meta, "is_fisheye": True})
+    assert fisheye.status_code == 422 and fisheye.json()["code"] == "CAMERA_MODEL_UNSUPPORTED"
     r = c.post(f"/api/v1/scenes/{scene['id']}/poses", json=meta).json()
     assert r["matched"] == N_IMAGES and r["images_without_pose"] == []
     return scene["id"]

@@ -185,7 +185,7 @@ def load_transforms(folder: Path, eval_split: str = "test") -> Scene:
             cy = frame.get("cy", meta.get("cy", (mh or h) / 2)) * sy
             c2w = np.asarray(frame["transform_matrix"], dtype=np.float64) @ _GL_TO_CV
             cams.append(Camera(path.name, str(path), w, h, float(fl_x) * sx, float(fl_y) * sy, float(cx),
-                               float(cy), c2w.tolist(), split, distortion=_distortion(frame, meta)))
+                               float(cy), c2w.tolist(), split, distortion=lens_distortion(frame, meta)))
     if eval_split == "every-8th":
         for i, c in enumerate(cams):
             c.split = "test" if i % 8 == 0 else "train"
@@ -194,7 +194,7 @@ def load_transforms(folder: Path, eval_split: str = "test") -> Scene:
     return normalise(scene)
 
 
-def _distortion(frame: dict, meta: dict) -> list[float] | None:
+def lens_distortion(frame: dict, meta: dict) -> list[float] | None:
     """Instant-NGP's lens terms (a frame's own, else the file's) as OpenCV [k1, k2, p1, p2(, k3)]; None when
     all are zero. Fisheye lenses are refused: CAMERA_MODEL_UNSUPPORTED."""
     from worker.errors import PipelineError

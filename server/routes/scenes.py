@@ -405,6 +405,16 @@ async def upload_poses(scene_id: str, request: Request, p: Principal = Depends(a
         raise Problem(422, "The pose document has no 'frames' list.", "POSES_INVALID")
     if not any(k in doc for k in ("camera_angle_x", "fl_x")) and not all("fl_x" in f for f in frames):
         raise Problem(422, "Intrinsics missing: give camera_angle_x or fl_x.", "POSES_INVALID")
+    from worker.errors import PipelineError
+    from worker.scene import lens_distortion
+
+    try:  # a lens the engines cannot undo fails here, not in the job
+        for f in frames:
+            lens_distortion(f if isinstance(f, dict) else {}, doc)
+    except PipelineError as e:
+        raise Problem(422, e.message, e.code, e.hint) from e
+    except (TypeError, ValueError) as e:
+        raise Problem(422, f"Lens terms are not numbers: {e}", "POSES_INVALID") from e
     with st.db.session() as s:
         owned_scene(s, p, scene_id)
         images = s.scalars(select(Image).where(Image.scene_id == scene_id)).all()
