@@ -145,6 +145,7 @@ def _undistort_transforms(scene, work_dir: Path, ctx: StageContext):
         shutil.rmtree(out)
     maps: dict[tuple, tuple] = {}
     jobs = []
+    used: set[str] = set()
     for c in todo:
         model = "OPENCV" if len(c.distortion) == 4 else "FULL_OPENCV"
         extra = [] if model == "OPENCV" else [0.0, 0.0, 0.0]  # k4..k6 of the rational model
@@ -153,10 +154,14 @@ def _undistort_transforms(scene, work_dir: Path, ctx: StageContext):
         if key not in maps:
             maps[key] = undistort_maps(pycolmap.Camera(model=model, width=c.width, height=c.height, params=params))
         und, mx, my = maps[key]
-        dst = out / (Path(c.name).stem + ".png")
+        stem = Path(c.name).stem
+        if stem in used:  # frames in different folders may share a file name
+            stem = f"{stem}_{len(used)}"
+        used.add(stem)
+        dst = out / (stem + ".png")
         jobs.append((Path(c.image_path), dst, mx, my, False))
         if c.mask_path:
-            mdst = out / "masks" / (Path(c.name).stem + ".png")
+            mdst = out / "masks" / (stem + ".png")
             jobs.append((Path(c.mask_path), mdst, mx, my, True))
             c.mask_path = str(mdst)
         fx, fy, cx, cy = (float(v) for v in und.params[:4])
