@@ -229,9 +229,9 @@ def test_auto_stops_on_validation_views_held_out_of_training(tmp_path, datasets,
         trained_on.extend(c.name for c in cams)
         return data_cls(cams, *a, **k)
 
-    def held(model, cams, bg):
+    def held(model, cams):
         evaluated_on.append({c.name for c in cams})
-        return heldout(model, cams, bg)
+        return heldout(model, cams)
 
     monkeypatch.setattr(tr, "_Data", data)
     monkeypatch.setattr(tr, "_heldout_psnr", held)

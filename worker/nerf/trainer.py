@@ -184,7 +184,8 @@ def _eval_subset(scene: Scene, cfg) -> HeldOut:
     return HeldOut(cams, scene.background, cfg.eval_pixels, cfg.seed)
 
 
-def _heldout_psnr(model: Model, held: HeldOut, background: str | None) -> float:
+def _heldout_psnr(model: Model, held: HeldOut) -> float:
+    """Held-out PSNR now (one seam for the curve, the early stop and the final point)."""
     return held.psnr(model)
 
 
@@ -327,7 +328,7 @@ def _loop(ctx, cfg, state, model, opt, gen, data, eval_cams, scene, ck_path, las
         if eval_cams and (state["train_time"] - last_eval >= cfg.eval_every_seconds) and state["step"] >= 50 \
                 and model.grid.occupied_fraction() < 0.5:
             last_eval = state["train_time"]
-            p = _heldout_psnr(model, eval_cams, scene.background)
+            p = _heldout_psnr(model, eval_cams)
             state["curve"].append({"t": round(state["train_time"], 2), "step": state["step"], "psnr": round(p, 3)})
             if p > state["best_psnr"] + cfg.early_stop_min_delta:
                 state["best_psnr"], state["since_best"] = p, 0
@@ -357,7 +358,7 @@ def _finish(scene, out_dir, cfg, ctx, model, state, stopped, resumed_from, eval_
     # final held-out evaluation
     ctx.progress(1.0, "evaluating")
     if eval_cams and (not state["curve"] or state["curve"][-1]["step"] != state["step"]):
-        p = _heldout_psnr(model, eval_cams, scene.background)
+        p = _heldout_psnr(model, eval_cams)
         state["curve"].append({"t": round(train_seconds, 2), "step": state["step"], "psnr": round(p, 3)})
     test_cams = scene.test
     if cfg.eval_max_views and len(test_cams) > cfg.eval_max_views:
