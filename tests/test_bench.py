@@ -128,7 +128,7 @@ def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path
     from worker.bench.common import finished_run, request_config
 
     want = request_config("gaussians", "auto", {}, 0)
-    assert want["preset"] == "auto" and want["refine_frac"] > 0
+    assert want["preset"] == "auto" and want["seconds_per_view"] > 0
     report = {"status": "succeeded", "method": "gaussians", "preset": "auto", "options": {}, "seed": 0}
     (tmp_path / "eval").mkdir()
     (tmp_path / "report.json").write_text(json.dumps(report))
@@ -142,10 +142,10 @@ def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path
     # a field added since the run, at the default that keeps the old behaviour, is the same run...
     from worker.gaussians.config import GaussiansConfig
 
-    old = {k: v for k, v in want.items() if k != "refine_frac"}
-    assert with_config(old) is None  # ...but auto's refine_frac is not the default: auto changed
+    old = {k: v for k, v in want.items() if k != "seconds_per_view"}
+    assert with_config(old) is None  # ...but auto's seconds_per_view is not the default: auto changed
     balanced = request_config("gaussians", "balanced", {}, 0)
-    assert dataclasses.asdict(GaussiansConfig())["refine_frac"] == balanced["refine_frac"] == 0
+    assert dataclasses.asdict(GaussiansConfig())["seconds_per_view"] == balanced["seconds_per_view"] == 0
     report["preset"] = "balanced"
     (tmp_path / "report.json").write_text(json.dumps(report))
     (tmp_path / "eval" / "metrics.json").write_text(json.dumps(

@@ -262,6 +262,14 @@ def test_photos_train_at_most_1600_px_unless_asked():
 FAST = {"max_seconds": 1e6, "eval_points": 3, "eval_views": 2, "max_gaussians": 3000, "init_random": 1500,
         "densify_every": 20, "densify_from_step": 20, "checkpoint_seconds": 1e6}
 
+# the growth rule with compaction and a refinement window after it, half resolution until the count stops
+# growing and sizing by pixels: `auto` until session 18 (the trainer keeps the mechanisms; `auto` now trains
+# the whole schedule its views size)
+GATED = {"budget_per_view": 0, "budget_per_pixel": 0.75, "budget_factor": 6.0, "seconds_per_view": 0,
+         "full_res_after_growth": True, "refine_frac": 0.33, "compact_db": 0.5, "densify_until_frac": 0.4,
+         "early_full_res": False, "plateau_patience": 3,
+         "res_schedule": ((0.0, 0.25), (0.04, 0.5), (0.15, 1.0))}
+
 
 def _tiny_lego(datasets: Path, n_train=10, n_test=3, factor=0.125):
     from worker.scene import Scene, load_transforms
@@ -464,11 +472,11 @@ def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
         assert a[k].shape == b[k].shape and torch.allclose(a[k], b[k], atol=1e-6), k
 
 
-def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp_path, datasets):
+def test_growth_sized_from_pixels_freezes_when_psnr_stops_improving(tmp_path, datasets):
     from worker.gaussians.trainer import Trainer
 
     scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)  # known poses, no points: sized from pixels
-    cfg = make_config("auto", {"init_random": 500, "min_budget": 1000})
+    cfg = make_config("auto", {**GATED, "init_random": 500, "min_budget": 1000})
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     px = scene.train[0].width * scene.train[0].height
     assert tr.sizing["from"] == "pixels_per_view" and tr.budget == max(1000, int(cfg.budget_per_pixel * px))
@@ -515,8 +523,8 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     tr.elapsed = t1
     assert tr.frac() == 1.0
     # judge_res="full" (the fixed presets' evaluation): a window counts only at full resolution at both ends
-    trf = Trainer(scene, tmp_path, make_config("auto", {"init_random": 500, "min_budget": 1000, "judge_res": "full",
-                                                        "full_res_after_growth": False}),
+    trf = Trainer(scene, tmp_path, make_config("auto", {**GATED, "init_random": 500, "min_budget": 1000,
+                                                        "judge_res": "full", "full_res_after_growth": False}),
                   StageContext(out_dir=tmp_path))
     trf.fresh()
     assert trf.res_scale(f) == 1.0
@@ -566,6 +574,44 @@ def test_auto_sizes_from_pixels_and_freezes_growth_when_psnr_stops_improving(tmp
     assert tr2._plateau(late)
 
 
+def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(tmp_path, datasets, ext):
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
+    cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
+    assert cfg.early_full_res and cfg.res_switch_db == 0 and cfg.grow_window == 2
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    f = 0.3
+    assert tr.res_scale(f) == 0.5  # the schedule's full resolution is at 0.7
+
+    def point(t, full, scale):  # full-resolution PSNR, evaluated while training at `scale`
+        return {"t": t, "psnr": full, "judge_psnr": full + 3, "judge_scale": scale, "n_gaussians": 500}
+
+    # the full-resolution PSNR climbs while training at half resolution (fox): the cheap steps go on
+    tr.curve = [point(0.0, 10.0, 0.25), point(10.0, 26.0, 0.5), point(20.0, 26.8, 0.5), point(30.0, 27.0, 0.5)]
+    tr._gate_resolution(f)
+    assert tr.res_switch is None and tr.res_scale(f) == 0.5
+    # a window across a change of training scale says nothing
+    tr.curve = [point(0.0, 25.0, 0.25), point(10.0, 25.0, 0.5), point(20.0, 25.0, 0.5)]
+    tr._gate_resolution(f)
+    assert tr.res_switch is None
+    # a window that gained a little at full resolution (fox's worst, +0.09 dB) keeps the cheap steps
+    tr.curve = [point(0.0, 10.0, 0.25), point(10.0, 27.9, 0.5), point(20.0, 27.9, 0.5), point(30.0, 27.99, 0.5)]
+    tr._gate_resolution(f)
+    assert tr.res_switch is None
+    # two rounds at half resolution that lost PSNR at full resolution (lego: it sharpened at half resolution
+    # only): full resolution from here on, and a resumed run knows
+    tr.curve.append(point(40.0, 27.6, 0.5))
+    tr._gate_resolution(f)
+    sw = tr.res_switch
+    assert sw["from_scale"] == 0.5 and sw["gain_db"] == pytest.approx(-0.3) and sw["t"] == 40.0
+    assert tr.res_scale(f) == 1.0 and tr.res_scale(0.01) == 1.0
+    assert tr.state()["res_switch"] == sw
+    # the fixed presets follow their schedule
+    assert not make_config("balanced").early_full_res
+
+
 def test_auto_evaluates_growth_at_one_phase_of_the_densification_cycle(tmp_path, datasets):
     from worker.gaussians.trainer import Trainer
 
@@ -592,23 +638,46 @@ def test_auto_evaluates_growth_at_one_phase_of_the_densification_cycle(tmp_path,
     assert fixed._at_eval_phase(f)  # the fixed presets evaluate on the clock
 
 
-def test_auto_sizes_a_sparse_sfm_model_by_its_pixels_the_fixed_presets_by_its_points(datasets):
+def test_auto_sizes_by_views_a_pixel_sizing_takes_the_larger_the_fixed_presets_the_points(datasets):
     import dataclasses
 
-    from worker.gaussians.trainer import _budget
+    from worker.gaussians.trainer import Trainer, _budget
 
     lego = _tiny_lego(datasets, n_train=4, n_test=1, factor=1.0)  # 400×400 views
     rng = np.random.default_rng(0)
     sparse = dataclasses.replace(lego, points=rng.normal(size=(2000, 3)).astype(np.float32))  # 12k by points
-    auto, balanced = make_config("auto"), make_config("balanced")
+    # auto: the views the model is fit to decide alone, validation views included, points or not
+    auto = make_config("auto")
     n, sizing = _budget(sparse, auto)
-    assert sizing["from"] == "pixels_per_view" and n == int(auto.budget_per_pixel * 400 * 400)  # 120k
-    assert sizing["points"] == 2000 and sizing["by_points"] == max(auto.min_budget, 6 * 2000)
+    assert sizing == {"from": "views", "views": 4, "factor": auto.budget_per_view}
+    assert n == max(auto.min_budget, int(auto.budget_per_view * 4))
+    n, sizing = _budget(sparse, make_config("auto", {"budget_per_view": 6000, "budget_per_pixel": 0.75}))
+    assert sizing["from"] == "views" and n == 24_000
+    held = dataclasses.replace(lego, cameras=[dataclasses.replace(c, split="val") if i == 0 else c
+                                              for i, c in enumerate(lego.cameras)])
+    assert _budget(held, make_config("auto", {"budget_per_view": 6000}))[0] == 24_000
+    # and so does its training time, under the cap; a max_seconds asked for is the time budget itself
+    nowhere = Path("/nonexistent")  # nothing is written: only the sizing is read
+    ctx = StageContext(out_dir=nowhere)
+    tr = Trainer(lego, nowhere, make_config("auto", {"init_points": "random"}), ctx)
+    assert tr.max_seconds == pytest.approx(auto.seconds_per_view * 4) and tr.sizing["seconds"] == tr.max_seconds
+    many = _tiny_lego(datasets, n_train=100, n_test=1)
+    assert Trainer(many, nowhere, make_config("auto", {"init_points": "random"}), ctx).max_seconds == \
+        min(auto.max_seconds, 100 * auto.seconds_per_view)
+    asked = Trainer(lego, nowhere, make_config("auto", {"init_points": "random", "max_seconds": 500}), ctx)
+    assert asked.max_seconds == 500 and "seconds" not in asked.sizing
+    # a preset that sizes by pixels takes the larger of pixels and points: a sparse SfM model is no evidence
+    # of a simple scene
+    px = make_config("auto", {"budget_per_view": 0, "budget_per_pixel": 0.75})
+    n, sizing = _budget(sparse, px)
+    assert sizing["from"] == "pixels_per_view" and n == int(px.budget_per_pixel * 400 * 400)  # 120k
+    assert sizing["points"] == 2000 and sizing["by_points"] == max(px.min_budget, int(px.budget_factor * 2000))
+    balanced = make_config("balanced")
     n, sizing = _budget(sparse, balanced)  # no pixel sizing: the points decide
     assert sizing["from"] == "sfm_points" and n == int(balanced.budget_factor * 2000)
     dense = dataclasses.replace(lego, points=rng.normal(size=(30_000, 3)).astype(np.float32))
-    n, sizing = _budget(dense, make_config("auto", {"budget_per_pixel": 0.1}))  # 16k by pixels
-    assert sizing["from"] == "sfm_points" and n == auto.max_budget  # the larger of the two, clamped
+    n, sizing = _budget(dense, make_config("auto", {"budget_per_view": 0, "budget_per_pixel": 0.1}))  # 16k
+    assert sizing["from"] == "sfm_points" and n == px.max_budget  # the larger of the two, clamped
 
 
 def test_sh_bands_are_kept_only_where_the_held_out_views_need_them(tmp_path, datasets, ext):
@@ -925,6 +994,36 @@ def test_auto_reads_validation_views_held_out_of_training_not_the_test_views(tmp
     fixed = Trainer(scene, tmp_path / "b", make_config("balanced", {"init_points": "random"}),
                     StageContext(out_dir=tmp_path))
     assert fixed.val_views == [] and {c.name for c in fixed.eval_cams} <= {c.name for c in scene.test}
+
+
+def test_validation_views_join_training_once_the_rules_that_read_them_are_done(tmp_path, datasets, ext):
+    scene = _tiny_lego(datasets, n_train=10, n_test=2)
+    opts = {**FAST, "max_steps": 60, "eval_points": 6, "eval_from": "train", "val_rejoin_at": 0.5,
+            "densify_until_frac": 0.3, "init_points": "random"}
+    ref = tmp_path / "ref"
+    m = train(scene, ref, "balanced", opts, StageContext(out_dir=ref, threads=1, resume=False))
+    rj = m["val_rejoined"]
+    assert m["val_views"] and rj["views"] == len(m["val_views"]) and rj["step"] == 30
+    # every view, the rejoined one too, was trained on (each view's loss is kept by its index)
+    assert m["view_fit"]["views"] == 10
+    assert all(p.get("val_trained") for p in m["curve"] if p["step"] > 30)
+    assert not any(p.get("val_trained") for p in m["curve"] if p["step"] < 30)
+    # never before the rules are done: a growth that runs to 0.8 of the schedule holds the views until then
+    late = train(scene, tmp_path / "late", "balanced", {**opts, "densify_until_frac": 0.8},
+                 StageContext(out_dir=tmp_path / "late", threads=1, resume=False))
+    assert late["val_rejoined"]["step"] == 48
+    # a run resumed after the views joined trains on all of them again, exactly as the uninterrupted one
+    run = tmp_path / "run"
+    with pytest.raises(Canceled):
+        train(scene, run, "balanced", opts, _CancelAfter(out_dir=run, threads=1, resume=True, after=45))
+    assert torch.load(run / "model" / "ckpt.pt", weights_only=False)["rejoined"]["step"] == 30
+    again = train(scene, run, "balanced", opts, StageContext(out_dir=run, threads=1, resume=True))
+    assert again["resumed_from_step"] == 45
+    assert {k: v for k, v in again["val_rejoined"].items() if k != "t"} == {k: v for k, v in rj.items() if k != "t"}
+    a = torch.load(ref / "model" / "ckpt.pt", weights_only=False)["params"]
+    b = torch.load(run / "model" / "ckpt.pt", weights_only=False)["params"]
+    for k in a:
+        assert a[k].shape == b[k].shape and torch.allclose(a[k], b[k], atol=1e-6), k
 
 
 def test_textureless_views_fall_back_to_random_points(tmp_path, datasets):

@@ -12,6 +12,11 @@ class GaussiansConfig:
     # budget
     max_seconds: float = 600.0  # wall seconds of training (held-out evaluation and checkpoints not counted)
     max_steps: int = 0  # 0 = no step limit (tests use a small one for determinism)
+    # > 0: the time budget sized from the scene, this many seconds per view the model is fit to (validation
+    # views too), with max_seconds as its cap: a view is a constraint to fit, and the fewer a scene has, the
+    # sooner more training fits them and not the scene (fox, 43 views, gained 0.4 dB from 540 to 1800 s of
+    # training when its gaussians stayed few enough; lego, 100 views, 1.7 dB)
+    seconds_per_view: float = 0.0
     max_gaussians: int = 0  # 0 = from the scene: budget_factor × SfM points, clamped to [min, max]_budget
     budget_factor: float = 10.0
     min_budget: int = 20_000
@@ -19,6 +24,11 @@ class GaussiansConfig:
     # a scene without SfM points (known poses): budget from the training views' pixels (this many gaussians per
     # pixel of one view at the training resolution, clamped as above); 0 = max_budget
     budget_per_pixel: float = 0.0
+    # > 0: the budget from the number of training views instead (this many gaussians a view, clamped as above),
+    # with or without SfM points. Views are what constrain a gaussian: the fewer there are, the sooner extra
+    # capacity fits the training views and not the scene (fox, 43 views: 394k gaussians scored 0.4 dB under
+    # 150k; lego, 100 views: 395k scored 1.7 dB over 147k; sceaux, 9 views: 16k over 52k)
+    budget_per_view: float = 0.0
     # growth: "schedule" fills the budget on a fixed schedule; "while_improving" checks held-out PSNR at each
     # evaluation at full resolution and freezes the count where a round of growth gained < grow_min_db
     growth: str = "schedule"
@@ -77,6 +87,15 @@ class GaussiansConfig:
     resolution: int = 0
     max_side: int = 1600
     res_schedule: tuple[tuple[float, float], ...] = ((0.0, 0.25), (0.08, 0.5), (0.25, 1.0))
+    # True: full resolution comes early once steps below it stop paying where it counts: over the last
+    # grow_window held-out evaluations, all made while training at one reduced scale, the full-resolution
+    # PSNR gained < res_switch_db a round (res_switch in metrics.json). Trained at half resolution, fox's
+    # full-resolution PSNR climbed with it (26.0 to 28.6 dB), lego's stayed at 25 dB while its half-resolution
+    # PSNR climbed from 28.6 to 34.6: lego's cheap steps were wasted, fox's were not. The bar is 0 (the
+    # full-resolution PSNR fell over the window): lego's window fell 0.25 dB, fox's gained +0.09 at worst,
+    # and a bar of 0.05 a round switched a fox run at that window (29.52 dB against 30.36 and 30.89)
+    early_full_res: bool = False
+    res_switch_db: float = 0.0
     # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
     # learned with the scene. "auto" refines known poses (not those our own SfM has just bundle-adjusted, nor a
     # COLMAP model's) when the points triangulated from them reproject worse than pose_refine_px on average:
@@ -119,6 +138,12 @@ class GaussiansConfig:
     # (~10 % of the training views, at most eval_views, held out of training: the views the auto rules
     # read are then never the ones the final PSNR is measured on)
     eval_from: str = "test"
+    # eval_from="train": where in the schedule the validation views join training (1.0 = never), once every
+    # rule that reads them is done (growth over, SH bands pruned), so their pixels are not lost to the model:
+    # fox's test views are between training views, and 4 of its 43 held out cost more than what the rules
+    # read from them was worth. The curve then reads views being trained on (points marked val_trained) and
+    # nothing stops at a plateau any more
+    val_rejoin_at: float = 1.0
     early_stop: bool = False
     plateau_db: float = 0.05
     plateau_patience: int = 3
@@ -150,30 +175,31 @@ PRESETS: dict[str, GaussiansConfig] = {
         preset="quality", max_seconds=1800.0, budget_factor=25.0, min_budget=50_000, max_budget=400_000,
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
-    # sizes the model from the scene (SfM points, or pixels per view) and grows it at half resolution only while
-    # held-out PSNR at that resolution improves (two rounds together under 0.2 dB freeze it); once growth stops
-    # paying it drops the least-contributing gaussians worth < 0.5 dB held-out and refines at full resolution
-    # for a third of the time growth took (a count that hit the ceiling trains on at full resolution to a
-    # plateau); the SH bands are kept where they are worth 0.05 dB held-out, and then only on the gaussians that
-    # hold the smallest share of the view-dependent energy (80, 90, 95 or 98 %) that loses < 0.05 dB held out,
-    # decided at 0.8 of refinement (of the run without one) so that the rest tunes the bands kept; in a
-    # refinement window the learning rates anneal to 0.1× from half the schedule; max_seconds is a cap, under
-    # half of quality's
+    # sized from the scene's views: 1,400 gaussians and 6 s of training a view (fox, 43 views: 60k, 258 s;
+    # lego, 100: 140k, 600 s), capped at 840 s. Balanced's schedule in that time, but at half resolution
+    # until 0.7 of it: fox at 60k in 270 s scored 30.90 dB against 30.32 with full resolution from 0.45
+    # (docs/benchmarks/suites/README.md, session 18), and lego at 140k in 600 s 32.52, its full-resolution
+    # PSNR flat at 25 dB while it trained at half: full resolution comes early where two rounds at half
+    # resolution lose PSNR at full resolution. Growth stops early where two rounds together gain
+    # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
+    # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90,
+    # 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest
+    # tunes the bands kept
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=840.0, budget_factor=6.0, min_budget=20_000, max_budget=120_000,
-        budget_per_pixel=0.75, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        refine_frac=0.33, sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
-        lr_anneal_from=0.5, lr_anneal_to=0.1, eval_from="train", judge_res="train",
-        full_res_after_growth=True, compact_db=0.5, eval_before_densify=True,
-        init_random=10_000, early_stop=True,
-        plateau_db=0.05, plateau_patience=3, eval_points=30, densify_until_frac=0.4, densify_from_step=50,
-        res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), checkpoint_seconds=120.0, ssim_from_frac=0.4),
+        preset="auto", max_seconds=840.0, seconds_per_view=6.0, budget_per_view=1400.0, min_budget=20_000,
+        max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
+        judge_res="train", eval_before_densify=True, eval_from="train", early_full_res=True,
+        sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
+        early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
+        res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,
+        densify_until_frac=0.5, ssim_weight=0.2, ssim_from_frac=0.5, checkpoint_seconds=120.0),
 }
 
 OPTIONS: list[dict[str, Any]] = [
     {"name": "preset", "type": "choice", "default": "balanced", "choices": list(PRESETS), "min": None,
      "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (sized from "
-                          "the scene, grows while held-out PSNR improves, stops at a plateau, ≤ 14 min)."},
+                          "the scene's views: 6 s and 1,400 gaussians a view, ≤ 14 min; grows while held-out "
+                          "PSNR improves, stops at a plateau)."},
     {"name": "max_seconds", "type": "float", "default": None, "min": 5, "max": 86_400, "choices": None,
      "help": "Training wall-time budget in seconds (overrides the preset's)."},
     {"name": "max_gaussians", "type": "int", "default": None, "min": 1_000, "max": 10_000_000,
@@ -230,6 +256,8 @@ def make_config(preset: str | None = None, options: dict[str, Any] | None = None
         elif isinstance(cur, tuple):
             v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         updates[k] = v
+    if "max_seconds" in updates and "seconds_per_view" not in updates:
+        updates["seconds_per_view"] = 0.0  # a budget asked for is the budget, not a cap on the preset's sizing
     cfg = replace(cfg, **updates)
     if cfg.sh_degree < 0 or cfg.sh_degree > 3:
         raise ValueError("sh_degree must be 0..3")

@@ -211,6 +211,17 @@ class Views:
                 imgs.append(torch.from_numpy(np.ascontiguousarray(im, dtype=np.float32)))
             self.cache[f] = (cams, imgs)
 
+    def extend(self, cams: list[Camera]) -> None:
+        """Appends views (their images decoded at every level already cached): indices of the others stay."""
+        levels = sorted(self.cache)
+        more = Views(cams, self.background, 1.0)  # keyed by the same factors as this cache
+        more.preload(levels)
+        for f in levels:
+            c0, i0 = self.cache[f]
+            c1, i1 = more.cache[f]
+            self.cache[f] = (c0 + c1, i0 + i1)
+        self.cams = self.cams + cams
+
     def level(self, scale: float) -> tuple[list[Camera], list[torch.Tensor]]:
         f = self.base * scale
         if f not in self.cache:
@@ -248,7 +259,8 @@ def _bg_tensor(name: str, gen: torch.Generator) -> torch.Tensor:
 
 
 def _budget(scene: Scene, cfg: GaussiansConfig, base: float = 1.0) -> tuple[int, dict[str, Any]]:
-    """The gaussian count the scene gets, and what it was sized from (reported). SfM points say how much
+    """The gaussian count the scene gets, and what it was sized from (reported). With budget_per_view, the
+    number of views the model is fit to decides alone. Otherwise SfM points say how much
     texture the scene has (budget_factor × points); pixels say how much detail one view can show
     (budget_per_pixel × a view's pixels). A preset that sizes by pixels takes the larger of the two: a sparse
     SfM model (beer can: 4.4k points from 71 views) is no evidence of a simple scene, and growth, not the
@@ -256,6 +268,10 @@ def _budget(scene: Scene, cfg: GaussiansConfig, base: float = 1.0) -> tuple[int,
     if cfg.max_gaussians:
         return int(cfg.max_gaussians), {"from": "max_gaussians"}
     clamp = lambda x: int(min(cfg.max_budget, max(cfg.min_budget, x)))  # noqa: E731
+    if cfg.budget_per_view > 0 and scene.train:
+        # every view the model is fit to, validation views too (they rejoin training or inform its rules)
+        views = len(scene.train) + len(scene.val)
+        return clamp(cfg.budget_per_view * views), {"from": "views", "views": views, "factor": cfg.budget_per_view}
     n = len(scene.points)
     by_px = None
     if cfg.budget_per_pixel > 0 and scene.train:  # the detail a view can show
@@ -323,6 +339,11 @@ class Trainer:
         self.base = base_factor(scene.train[0], cfg)
         self.budget, self.sizing = _budget(scene, cfg, self.base)
         self.sizing["budget"] = self.budget
+        # the time budget: the config's, or seconds_per_view × the views the model is fit to, under it
+        self.max_seconds = cfg.max_seconds
+        if cfg.seconds_per_view > 0:
+            self.max_seconds = min(cfg.max_seconds, cfg.seconds_per_view * (len(scene.train) + len(scene.val)))
+            self.sizing["seconds"] = round(self.max_seconds, 3)
         self.init_points, self.init = self._init_points()
         # why the count stopped growing: schedule | psnr (a round of growth gained < grow_min_db) | budget
         self.growth: dict[str, Any] = {"rule": cfg.growth, "stopped": None}
@@ -339,6 +360,10 @@ class Trainer:
         self.sh_rows: int | None = None
         self.sh_pruning: dict[str, Any] | None = None
         self.compaction: dict[str, Any] | None = None
+        # where the validation views joined training (val_rejoin_at), or None
+        self.rejoined: dict[str, Any] | None = None
+        # where full resolution came early (early_full_res), or None
+        self.res_switch: dict[str, Any] | None = None
         # auto: known poses whose triangulated points show them off. The points are evidence even where too
         # few were found to start from (poses off by 2° triangulate fewer); none at all: no evidence, no refining
         tri = self.init if "mean_reproj_error" in self.init else (self.init.get("triangulation") or {})
@@ -380,7 +405,7 @@ class Trainer:
         if self.refine is not None:
             t0, f0, t1 = self.refine
             return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
-        f = self.elapsed / max(self.cfg.max_seconds, 1e-9)
+        f = self.elapsed / max(self.max_seconds, 1e-9)
         if self.cfg.max_steps:
             f = max(f, self.step / self.cfg.max_steps)
         return min(1.0, f)
@@ -390,6 +415,8 @@ class Trainer:
         for start, scale in self.cfg.res_schedule:
             if f >= start:
                 s = scale
+        if self.res_switch is not None:  # reduced resolution stopped paying at full resolution
+            s = 1.0
         if self.cfg.full_res_after_growth:  # full resolution waits for the count to stop growing
             below = [scale for _, scale in self.cfg.res_schedule if scale < 1.0]
             grown = self.growth["stopped"] or f >= self.cfg.densify_until_frac
@@ -461,7 +488,8 @@ class Trainer:
                 "growth": self.growth, "refine": self.refine, "sh_cap": self.sh_cap, "sh_rows": self.sh_rows,
                 "compaction": self.compaction,
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
-                "view_loss": self.view_loss, "version": 1}
+                "view_loss": self.view_loss, "rejoined": self.rejoined, "res_switch": self.res_switch,
+                "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -488,6 +516,8 @@ class Trainer:
         if self.poses is not None and st.get("poses"):
             self.poses.load_state_dict(st["poses"])
         self.view_loss = dict(st.get("view_loss") or {})
+        self.rejoined = st.get("rejoined")  # the views themselves are appended once the images are loaded
+        self.res_switch = st.get("res_switch")
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
@@ -589,6 +619,8 @@ class Trainer:
         t0 = time.perf_counter()
         val = self.subset_psnr()
         point = {"t": round(self.elapsed, 3), "step": self.step, "psnr": val, "n_gaussians": self.n}
+        if self._val_trained:
+            point["val_trained"] = True
         if self.cfg.judge_res == "train":
             s = self.res_scale(self.frac())
             point.update(judge_scale=round(s, 6), judge_psnr=val if s >= 1.0 else self.subset_psnr(scale=s))
@@ -632,8 +664,10 @@ class Trainer:
         with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)
             self.views.preload(sorted({self._floor_scale(s) for _, s in cfg.res_schedule} | {self.res_scale(0.0)}
                                       | {self._floor_scale(1.0)}))
+            if self._val_trained:  # resumed after the validation views joined training
+                self.views.extend(self._val_cams())
         stopped = "budget"
-        eval_every = cfg.max_seconds / max(1, cfg.eval_points)
+        eval_every = self.max_seconds / max(1, cfg.eval_points)
         next_eval = (math.floor(self.elapsed / eval_every) + 1) * eval_every if self.curve else 0.0
         last_ckpt = time.perf_counter()
         last_progress = 0.0
@@ -651,11 +685,15 @@ class Trainer:
                     and (self.refine is not None or f >= cfg.densify_until_frac) \
                     and self.sh_degree(f) >= self.sh_degree(1.0):
                 self.prune_sh()  # every band is on and trained; the rest of the schedule tunes the kept ones
+            if self.val_views and self.rejoined is None and f >= cfg.val_rejoin_at and self._rules_done(f):
+                self.rejoin_validation(f)
             if self.elapsed >= next_eval and self._at_eval_phase(f):
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
                 if cfg.growth == "while_improving":
                     self._gate_growth(f)
+                if cfg.early_full_res:
+                    self._gate_resolution(f)
                 if cfg.early_stop and self._plateau(f):
                     stopped = "plateau"
                     break
@@ -728,7 +766,7 @@ class Trainer:
             same_res = "judge_psnr" in prev and prev.get("judge_scale") == cur.get("judge_scale")
             gain = cur.get("judge_psnr", cur["psnr"]) - prev.get("judge_psnr", prev["psnr"])
         else:
-            same_res = self.res_scale(prev["t"] / max(c.max_seconds, 1e-9)) >= 1.0
+            same_res = self.res_scale(prev["t"] / max(self.max_seconds, 1e-9)) >= 1.0
             gain = cur["psnr"] - prev["psnr"]
         if not (same_res and cur["n_gaussians"] > prev["n_gaussians"]):
             return
@@ -751,6 +789,25 @@ class Trainer:
             self.compact(cur.get("judge_scale", 1.0) if c.judge_res == "train" else 1.0)
             self._start_refine(f, cur["t"])
 
+    def _gate_resolution(self, f: float) -> None:
+        """Switches to full resolution before the schedule does once training below it stops paying at it:
+        over the last grow_window evaluations, all made while training at one reduced scale, the
+        full-resolution held-out PSNR gained less than res_switch_db a round. A model trained at half
+        resolution may sharpen at half resolution and not at full (lego), and then every cheap step is
+        wasted; where it gains at full resolution too (fox), the cheap steps go on to the schedule's switch."""
+        c = self.cfg
+        w = max(1, c.grow_window)
+        if self.res_switch is not None or len(self.curve) < w + 1 or self.res_scale(f) >= 1.0:
+            return
+        last = self.curve[-(w + 1):]
+        scales = {x.get("judge_scale", self.res_scale(x["t"] / max(self.max_seconds, 1e-9))) for x in last}
+        if len(scales) > 1:  # a window across a change of training scale says nothing of either
+            return
+        gain = last[-1]["psnr"] - last[0]["psnr"]
+        if gain < c.res_switch_db * w:
+            self.res_switch = {"t": last[-1]["t"], "step": self.step, "frac": round(f, 4), "gain_db": round(gain, 4),
+                               "from_scale": next(iter(scales)), "window": w}
+
     def _start_refine(self, f: float, t: float) -> None:
         """Growth stopped paying, so the model has the capacity the scene needs and what is left is polish:
         give it refine_frac of the time growth took (never past the budget) instead of the rest of the
@@ -758,7 +815,7 @@ class Trainer:
         c = self.cfg
         if c.refine_frac <= 0 or self.refine is not None:
             return
-        end = min(c.max_seconds, t * (1.0 + c.refine_frac))
+        end = min(self.max_seconds, t * (1.0 + c.refine_frac))
         self.refine = (t, f, end)
         self.growth["refine_until"] = round(end, 3)
 
@@ -897,8 +954,38 @@ class Trainer:
         return {"mode": "sparse", "share": kept, "rows": m, "of": self.n, "tried_db": tried,
                 "sparse_cost_db": tried[str(kept)]}
 
+    def _rules_done(self, f: float) -> bool:
+        """Whether every rule that reads the validation views has decided: the count no longer grows and the
+        SH bands (where the preset prunes them) are pruned."""
+        c = self.cfg
+        grown = bool(self.growth["stopped"]) or f >= c.densify_until_frac
+        return grown and (c.sh_prune_db <= 0 or self.sh_pruning is not None)
+
+    @property
+    def _val_trained(self) -> bool:
+        """Whether the validation views have joined training (not where the rejoin was skipped)."""
+        return self.rejoined is not None and "skipped" not in self.rejoined
+
+    def _val_cams(self) -> list[Camera]:
+        names = set(self.val_views)
+        return [c for c in self.scene.val if c.name in names]  # at the input's scale, as scene.train
+
+    def rejoin_validation(self, f: float) -> None:
+        """The validation views join the training views for the rest of the schedule (val_rejoin_at). Not
+        where poses are refined: the refiner holds one pose per training view from the start."""
+        if self.poses is not None:
+            self.rejoined = {"skipped": "pose refinement holds the training views' poses"}
+            return
+        cams = self._val_cams()
+        self.views.extend(cams)
+        self.perm = []  # the next epoch shuffles all of them
+        self.rejoined = {"frac": round(f, 4), "t": round(self.elapsed, 3), "step": self.step, "views": len(cams)}
+        self.ctx.emit("log", {"message": f"{len(cams)} validation view(s) join training at step {self.step}"})
+
     def _plateau(self, f: float) -> bool:
         c = self.cfg
+        if self._val_trained:
+            return False  # the validation views are trained on now: a plateau there says nothing
         growing = f < c.densify_until_frac and self.growth["stopped"] != "psnr"
         # a refinement window is where the learning rate anneals and the last dB comes (fox: +0.8 dB in
         # balanced's second half); it has its own end, so a flat stretch inside it is no reason to stop
@@ -1009,7 +1096,8 @@ class Trainer:
             # how much of the machine the run actually got when other processes share it
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
-            "init": self.init, "val_views": self.val_views,
+            "init": self.init, "val_views": self.val_views, "val_rejoined": self.rejoined,
+            "res_switch": self.res_switch,
             "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
             "pose_refine": {"mode": cfg.pose_refine, "refined": self.poses is not None,
                             "reproj_px": self.pose_reproj_px,

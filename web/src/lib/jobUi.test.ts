@@ -15,6 +15,9 @@ describe("why training stopped and how big the model grew", () => {
     expect(growthNote({ sizing, growth: { stopped: "budget", n: 127000 } })).toContain("grew to the ceiling 128,000");
     expect(growthNote({ sizing: { from: "sfm_points", budget: 60000 }, growth: { stopped: "schedule" } })).toContain("SfM points");
     expect(growthNote({ psnr: 30 })).toBeNull();
+    const byViews = growthNote({ sizing: { from: "views", views: 43, budget: 60200, seconds: 258 }, growth: { stopped: "schedule" } });
+    expect(byViews).toContain("ceiling 60,200 (from 43 views)");
+    expect(byViews).toContain("258 s of training sized from the views");
     // auto's two-round window, on an SfM scene sized by its pixels
     expect(growthNote({ sizing: { from: "pixels_per_view", budget: 120000, by_points: 26484 },
       growth: { stopped: "psnr", n: 93657, gain_db: -0.2, window: 2 } }))

@@ -49,9 +49,10 @@ export function stopReason(m: Record<string, unknown>): string | null {
 /** How the model's size was decided (gaussians: `sizing` and `growth`). */
 export function growthNote(m: Record<string, unknown>): string | null {
   const g = m.growth as { stopped?: string; n?: number; gain_db?: number; refine_until?: number; window?: number } | undefined;
-  const sz = m.sizing as { from?: string; budget?: number; by_points?: number } | undefined;
+  const sz = m.sizing as { from?: string; budget?: number; by_points?: number; views?: number; seconds?: number } | undefined;
   if (!g || !sz) return null;
-  const from = { sfm_points: "SfM points", pixels_per_view: "pixels per view", max_gaussians: "max_gaussians option", max_budget: "the preset's ceiling" }[sz.from ?? ""] ?? sz.from;
+  const from = { sfm_points: "SfM points", pixels_per_view: "pixels per view", max_gaussians: "max_gaussians option", max_budget: "the preset's ceiling" }[sz.from ?? ""]
+    ?? (sz.from === "views" ? `${sz.views} views` : sz.from);
   // a scene with SfM points that auto sized by its pixels instead: say what the points alone would have given
   const over = sz.by_points ? `, more than the SfM points' ${sz.by_points.toLocaleString("en-US")}` : "";
   const cap = `ceiling ${sz.budget?.toLocaleString("en-US")} (from ${from}${over})`;
@@ -74,5 +75,7 @@ export function growthNote(m: Record<string, unknown>): string | null {
   const rounds = (g.window ?? 1) > 1 ? `the last ${g.window} rounds gained` : "a round gained";
   if (g.stopped === "psnr") note = `growth stopped at ${g.n?.toLocaleString("en-US")}: ${rounds} only ${g.gain_db?.toFixed(2)} dB; ${cap}`;
   else if (g.stopped === "budget") note = `grew to the ${cap}`;
-  return start + note + refine + bands;
+  // a time budget sized from the views (seconds_per_view)
+  const time = sz.seconds ? `; ${Math.round(sz.seconds)} s of training sized from the views` : "";
+  return start + note + refine + time + bands;
 }
