@@ -1006,6 +1006,7 @@ def test_validation_views_join_training_once_the_rules_that_read_them_are_done(t
     assert m["val_views"] and rj["views"] == len(m["val_views"]) and rj["step"] == 30
     # every view, the rejoined one too, was trained on (each view's loss is kept by its index)
     assert m["view_fit"]["views"] == 10
+    assert m["curve"][-1]["step"] == 60 and m["curve"][-1]["val_trained"]  # the last point is after the join
     assert all(p.get("val_trained") for p in m["curve"] if p["step"] > 30)
     assert not any(p.get("val_trained") for p in m["curve"] if p["step"] < 30)
     # never before the rules are done: a growth that runs to 0.8 of the schedule holds the views until then

@@ -14,8 +14,8 @@ class GaussiansConfig:
     max_steps: int = 0  # 0 = no step limit (tests use a small one for determinism)
     # > 0: the time budget sized from the scene, this many seconds per view the model is fit to (validation
     # views too), with max_seconds as its cap: a view is a constraint to fit, and the fewer a scene has, the
-    # sooner more training fits them and not the scene (fox, 43 views, gained 0.4 dB from 540 to 1800 s of
-    # training when its gaussians stayed few enough; lego, 100 views, 1.7 dB)
+    # sooner more training fits them and not the scene (fox, 43 views: quality's 1800 s scored 0.3 dB under
+    # balanced's 540 s; lego, 100 views: 1.7 dB over)
     seconds_per_view: float = 0.0
     max_gaussians: int = 0  # 0 = from the scene: budget_factor × SfM points, clamped to [min, max]_budget
     budget_factor: float = 10.0
@@ -26,8 +26,9 @@ class GaussiansConfig:
     budget_per_pixel: float = 0.0
     # > 0: the budget from the number of training views instead (this many gaussians a view, clamped as above),
     # with or without SfM points. Views are what constrain a gaussian: the fewer there are, the sooner extra
-    # capacity fits the training views and not the scene (fox, 43 views: 394k gaussians scored 0.4 dB under
-    # 150k; lego, 100 views: 395k scored 1.7 dB over 147k; sceaux, 9 views: 16k over 52k)
+    # capacity fits the training views and not the scene (fox, 43 views: 394k gaussians scored 0.3 dB under
+    # 148k; lego, 100 views: 395k scored 1.7 dB over 147k; sceaux, 9 views: preview's 16k 1.8 dB over
+    # balanced's 52k)
     budget_per_view: float = 0.0
     # growth: "schedule" fills the budget on a fixed schedule; "while_improving" checks held-out PSNR at each
     # evaluation at full resolution and freezes the count where a round of growth gained < grow_min_db
@@ -139,10 +140,10 @@ class GaussiansConfig:
     # read are then never the ones the final PSNR is measured on)
     eval_from: str = "test"
     # eval_from="train": where in the schedule the validation views join training (1.0 = never), once every
-    # rule that reads them is done (growth over, SH bands pruned), so their pixels are not lost to the model:
-    # fox's test views are between training views, and 4 of its 43 held out cost more than what the rules
-    # read from them was worth. The curve then reads views being trained on (points marked val_trained) and
-    # nothing stops at a plateau any more
+    # rule that reads them is done (growth over, SH bands pruned), so their pixels are not lost to the model.
+    # No preset uses it: paired on fox (session 18), rejoining at 0.8 moved the test PSNR by -0.05 dB, within
+    # the 0.16 dB between two identical branches. The curve then reads views being trained on (points marked
+    # val_trained) and nothing stops at a plateau any more
     val_rejoin_at: float = 1.0
     early_stop: bool = False
     plateau_db: float = 0.05

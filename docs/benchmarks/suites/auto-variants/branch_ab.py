@@ -17,14 +17,12 @@ one at a time, with nothing else on the machine: budgets are wall seconds. Meshe
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 from pathlib import Path
 
-ROOT = Path(os.environ.get("ROOT", Path(__file__).resolve().parents[4]))
-sys.path.insert(0, str(ROOT))
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from refine_ab import reconstruct_run, summary_rows, write_summary  # noqa: E402  (ROOT, OMP_WAIT_POLICY too)
 
 
 def _stage1(T, out: Path) -> None:
@@ -43,18 +41,9 @@ def _stage1(T, out: Path) -> None:
 
 
 def summary(out: Path) -> None:
-    rows = []
-    for m in sorted(out.glob("*/eval/metrics.json")):
-        x = json.loads(m.read_text())
-        rows.append({"branch": m.parent.parent.name, "psnr": round(x["psnr"], 4), "ssim": round(x["ssim"], 4),
-                     "train_seconds": x["train_seconds"], "steps": x["steps"], "n_gaussians": x["n_gaussians"],
-                     "model_bytes": x["model_bytes"], "sh_degree": x["sh_degree"], "sh_pruning": x["sh_pruning"],
-                     "val_views": x.get("val_views"), "val_rejoined": x.get("val_rejoined"),
-                     "views": {v["name"]: round(v["psnr"], 3) for v in x.get("views", [])},
-                     "resumed_from_step": x.get("resumed_from_step")})
-    from worker.bench.common import machine_info
-
-    (out / "branch-ab.json").write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=1))
+    rows = summary_rows(out, lambda x: {"val_views": x.get("val_views"), "val_rejoined": x.get("val_rejoined"),
+                                        "views": {v["name"]: round(v["psnr"], 3) for v in x.get("views", [])}})
+    write_summary(out / "branch-ab.json", rows)
     for r in rows:
         print(f'{r["branch"]:>20} {r["psnr"]:.3f} dB {r["train_seconds"]:.0f} s {r["steps"]} steps '
               f'{r["model_bytes"] / 1e6:.1f} MB SH {r["sh_degree"]}')
@@ -67,15 +56,8 @@ def main() -> None:
     ds, preset, name = sys.argv[2], sys.argv[3], sys.argv[4]
     opts = json.loads(sys.argv[5]) if len(sys.argv) > 5 else {}
     opts.setdefault("export_mesh", False)
-    import torch
-
-    from worker.context import StageContext, free_cores
-    from worker.datasets import datasets_dir
     from worker.gaussians import trainer as T
-    from worker.pipeline import ReconstructRequest, reconstruct
 
-    threads = free_cores()
-    torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
     run = out / name
     if run.exists():
@@ -88,11 +70,7 @@ def main() -> None:
             sys.exit(f"{out / 'branch.pt'} is missing: run stage 1 (NAME base) first")
         (run / "model").mkdir(parents=True)
         shutil.copy(out / "branch.pt", run / "model" / T.CKPT)
-    split = "test" if "lego" in ds else "every-8th"
-    ctx = StageContext(out_dir=run, threads=threads, seed=0, resume=True, scene_cache=out / "sfm-cache")
-    reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", preset, opts, split,
-                                   sfm_cache=out / "sfm-cache"), ctx)
-    x = json.loads((run / "eval" / "metrics.json").read_text())
+    x = reconstruct_run(out, ds, preset, run, opts)
     print(name, f'{x["psnr"]:.3f} dB', x["train_seconds"], "s", x["steps"], "steps", x["model_bytes"], "B",
           "rejoined", x.get("val_rejoined"), flush=True)
 

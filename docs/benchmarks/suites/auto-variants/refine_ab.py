@@ -106,18 +106,46 @@ def _branch(T, opts: dict) -> None:
         T.Trainer.train_step = train_step_freezing_first
 
 
-def summary(out: Path) -> None:
+def summary_rows(out: Path, extra) -> list[dict]:
+    """A row per finished branch under out: the figures every A/B reports, then extra(metrics)'s."""
     rows = []
     for m in sorted(out.glob("*/eval/metrics.json")):
         x = json.loads(m.read_text())
         rows.append({"branch": m.parent.parent.name, "psnr": round(x["psnr"], 4), "ssim": round(x["ssim"], 4),
                      "train_seconds": x["train_seconds"], "steps": x["steps"], "n_gaussians": x["n_gaussians"],
                      "model_bytes": x["model_bytes"], "sh_degree": x["sh_degree"], "sh_pruning": x["sh_pruning"],
-                     "froze_at": x["growth"].get("t"), "refine_until": x["growth"].get("refine_until"),
-                     "compaction": x["compaction"], "resumed_from_step": x.get("resumed_from_step")})
+                     **extra(x), "resumed_from_step": x.get("resumed_from_step")})
+    return rows
+
+
+def write_summary(path: Path, rows: list[dict]) -> None:
     from worker.bench.common import machine_info
 
-    (out / "refine-ab.json").write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=1))
+    path.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=1))
+
+
+def reconstruct_run(out: Path, ds: str, preset: str, run: Path, opts: dict) -> dict:
+    """Trains one branch in run (resuming the checkpoint copied there, if any); returns its metrics."""
+    import torch
+
+    from worker.context import StageContext, free_cores
+    from worker.datasets import datasets_dir
+    from worker.pipeline import ReconstructRequest, reconstruct
+
+    threads = free_cores()
+    torch.set_num_threads(threads)
+    split = "test" if "lego" in ds else "every-8th"
+    ctx = StageContext(out_dir=run, threads=threads, seed=0, resume=True, scene_cache=out / "sfm-cache")
+    reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", preset, opts, split,
+                                   sfm_cache=out / "sfm-cache"), ctx)
+    return json.loads((run / "eval" / "metrics.json").read_text())
+
+
+def summary(out: Path) -> None:
+    rows = summary_rows(out, lambda x: {"froze_at": x["growth"].get("t"),
+                                        "refine_until": x["growth"].get("refine_until"),
+                                        "compaction": x["compaction"]})
+    write_summary(out / "refine-ab.json", rows)
     for r in rows:
         print(f'{r["branch"]:>20} {r["psnr"]:.3f} dB {r["train_seconds"]:.0f} s {r["model_bytes"] / 1e6:.1f} MB '
               f'SH {r["sh_degree"]}')
@@ -130,15 +158,8 @@ def main() -> None:
     ds, name = sys.argv[2], sys.argv[3]
     opts = json.loads(sys.argv[4]) if len(sys.argv) > 4 and not sys.argv[4].startswith("--") else {}
     opts.setdefault("export_mesh", False)
-    import torch
-
-    from worker.context import StageContext, free_cores
-    from worker.datasets import datasets_dir
     from worker.gaussians import trainer as T
-    from worker.pipeline import ReconstructRequest, reconstruct
 
-    threads = free_cores()
-    torch.set_num_threads(threads)
     run = out / name
     ckpt = out / os.environ.get("CKPT", "freeze.pt")
     if name != "freeze" and not ckpt.exists():
@@ -153,11 +174,7 @@ def main() -> None:
         _branch(T, opts)
         (run / "model").mkdir(parents=True)
         shutil.copy(ckpt, run / "model" / T.CKPT)
-    split = "test" if "lego" in ds else "every-8th"
-    ctx = StageContext(out_dir=run, threads=threads, seed=0, resume=True, scene_cache=out / "sfm-cache")
-    reconstruct(ReconstructRequest(datasets_dir() / ds, run, "gaussians", "auto", opts, split,
-                                   sfm_cache=out / "sfm-cache"), ctx)
-    x = json.loads((run / "eval" / "metrics.json").read_text())
+    x = reconstruct_run(out, ds, "auto", run, opts)
     print(name, f'{x["psnr"]:.3f} dB', x["train_seconds"], "s", x["model_bytes"], "B", "SH", x["sh_degree"], flush=True)
     if name == "freeze" and not (out / "freeze.pt").exists():
         print(f'growth never froze (stopped: {x["growth"].get("stopped")}): no refinement to branch from', flush=True)
