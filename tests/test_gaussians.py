@@ -152,6 +152,28 @@ def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
     assert float(full.std()) > 0.05  # the view is not empty
 
 
+def test_a_view_at_half_resolution_with_its_dilation_scaled_is_the_full_view_averaged_down(ext):
+    """A gaussian dilated by 0.3 px² at every resolution covers four times the share of a half-resolution view
+    that it covers of the full one, so what is fit at half resolution is too fine at full (lego: 25 dB at full
+    resolution against 34.6 at half). With the dilation scaled by s² (CamT.blur), the half-resolution render
+    is the full one averaged down, to the error of point sampling."""
+    full_cam = B.CamT(_cam(96, 80).viewmat, 90.0, 92.0, 48.5, 39.5, 96, 80)
+    p = _params(600, 5)
+    p["scales"] = torch.log(torch.exp(p["scales"]) * 0.3)  # 0.2-2 px at full resolution: the dilation matters
+    bg = torch.tensor([1.0, 1.0, 1.0])
+    full, _ = B.render(p, full_cam, "cpu", bg, 3)
+    down = full.reshape(40, 2, 48, 2, 3).mean(dim=(1, 3))
+    half = dict(viewmat=full_cam.viewmat, fx=45.0, fy=46.0, cx=24.25, cy=19.75, width=48, height=40)
+    fixed, _ = B.render(p, B.CamT(**half), "cpu", bg, 3)
+    scaled, _ = B.render(p, B.CamT(**half, blur=B.BLUR / 4), "cpu", bg, 3)
+    err_fixed, err_scaled = float((fixed - down).abs().mean()), float((scaled - down).abs().mean())
+    assert float((full - 1).abs().mean()) > 0.05  # the view is not empty
+    assert err_scaled < 0.35 * err_fixed, (err_scaled, err_fixed)  # 0.0085 against 0.046
+    # the torch reference takes the same dilation
+    ref, _ = B.render(p, B.CamT(**half, blur=B.BLUR / 4), "torch", bg, 3)
+    assert _rel(scaled, ref) < 1e-3
+
+
 def test_a_build_killed_part_way_does_not_hang_the_next_load(ext):
     """torch's build lock is deleted only by the process that made it: a job killed while the kernels compiled
     used to leave every later load waiting forever. A load now clears a lock that no live build holds."""
@@ -612,6 +634,38 @@ def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(
     assert not make_config("balanced").early_full_res
 
 
+def test_views_trained_and_judged_below_full_resolution_take_the_scaled_dilation(tmp_path, datasets,
+                                                                               monkeypatch):
+    """The trainer renders a view at scale s with 0.3·s² px² of dilation (the training steps, the held-out
+    views judged at that scale, the contributions), and the full-resolution views with 0.3; scale_blur off
+    keeps 3DGS's 0.3 everywhere. (What that buys is in the suites: lego's full-resolution PSNR while training
+    at half resolution, 25.1 dB with 0.3, 31.1 with it scaled.)"""
+    import worker.gaussians.trainer as T
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
+    assert make_config("balanced").scale_blur and make_config("auto").scale_blur
+    seen = []
+
+    def spy(params, cam, *a, **k):
+        seen.append((on, cam.width, cam.blur))
+        return B.render(params, cam, *a, **k)
+
+    monkeypatch.setattr(T, "render", spy)
+    for on in (False, True):
+        opts = {**FAST, "init_points": "random", "res_schedule": ((0.0, 0.5), (0.5, 1.0)), "scale_blur": on}
+        tr = T.Trainer(scene, tmp_path / str(on), make_config("balanced", opts), StageContext(out_dir=tmp_path))
+        tr.fresh()
+        tr.train_step(0.1)  # half resolution
+        tr.train_step(0.6)  # full
+        tr.subset_psnr(scale=0.5)
+        tr.subset_psnr()
+    full = scene.train[0].width
+    half = [b for on, w, b in seen if on and w < full]
+    assert half and all(b == pytest.approx(0.075) for b in half)
+    assert all(b == pytest.approx(0.3) for on, w, b in seen if not on or w == full)
+    assert {w for _, w, _ in seen} == {full, full // 2}
+
+
 def test_auto_evaluates_growth_at_one_phase_of_the_densification_cycle(tmp_path, datasets):
     from worker.gaussians.trainer import Trainer
 
@@ -906,6 +960,7 @@ def test_cuda_backend_dispatch(monkeypatch):
     img, info = B.render(_params(5), cam, "cuda", torch.ones(3), 3)
     assert img.shape == (10, 20, 3) and calls["n"] == 5 and calls["sh_degree"] == 3
     assert calls["sh"] == (5, 16, 3) and calls["w"] == 20 and float(calls["K"][0, 0, 0]) == 40.0
+    assert calls["eps2d"] == B.BLUR
     assert info["visible"].shape == (5,)
     # densification reads each gaussian's own gradient through gsplat's camera axis
     from worker.gaussians.trainer import grow_stat

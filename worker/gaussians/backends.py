@@ -30,6 +30,9 @@ SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.37317633
 BACKENDS = ("cpu", "torch", "cuda")
 
 
+BLUR = 0.3  # px² of screen-space dilation at full resolution (3DGS's)
+
+
 @dataclass
 class CamT:
     """A camera as tensors for rendering: world-to-camera 4×4, intrinsics, size."""
@@ -41,6 +44,10 @@ class CamT:
     cy: float
     width: int
     height: int
+    # screen-space dilation (px², added to the 2D covariance, as 3DGS's 0.3). A view rendered at a fraction s of
+    # the full resolution takes 0.3·s² so that a gaussian covers the same share of the image at every scale:
+    # with 0.3 at half resolution, what lego learnt there scored 25 dB at full resolution against 34.6 at half
+    blur: float = BLUR
 
     @classmethod
     def from_camera(cls, cam: Any, device: str = "cpu") -> CamT:
@@ -183,7 +190,7 @@ class _FusedRender(torch.autograd.Function):
         ext = _ext.load()
         t0 = time.perf_counter()
         cam_args = (cam.viewmat.detach().contiguous(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                    NEAR, BLUR)
+                    NEAR, cam.blur)
         m2, conics, colors, opac, depths, extents = ext.project_forward(
             means.detach(), quats.detach(), scales.detach(), opacities.detach(), sh0.detach(), shN.detach(),
             sh_degree, *cam_args)
@@ -226,7 +233,6 @@ class _FusedRender(torch.autograd.Function):
 
 
 NEAR = 0.01
-BLUR = 0.3
 
 
 def rasterize(means2d, conics, colors, opacities, depths, extents, background, width: int, height: int,
@@ -268,7 +274,7 @@ def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background:
         opac = torch.sigmoid(params["opacities"])
         scales = torch.exp(params["scales"])
         means2d, conics, depths, extents = project(params["means"], params["quats"], scales, opac, cam,
-                                                   near=NEAR, blur=BLUR)
+                                                   near=NEAR, blur=cam.blur)
         visible = (extents[:, 0] > 0)
         colors = view_colors(params, cam, sh_degree)
     if means2d.requires_grad:
@@ -290,7 +296,7 @@ def _render_gsplat(params, cam: CamT, background, sh_degree):
     sh = torch.cat([params["sh0"], params["shN"]], dim=1)
     colors, alphas, meta = gsplat.rasterization(
         params["means"], params["quats"], torch.exp(params["scales"]), torch.sigmoid(params["opacities"]), sh,
-        cam.viewmat.to(dev)[None], K[None], cam.width, cam.height, sh_degree=sh_degree,
+        cam.viewmat.to(dev)[None], K[None], cam.width, cam.height, sh_degree=sh_degree, eps2d=cam.blur,
         backgrounds=background.to(dev)[None], packed=False)
     means2d = meta["means2d"]
     if means2d.requires_grad:

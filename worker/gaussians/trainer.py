@@ -21,7 +21,7 @@ from worker.context import StageContext, free_cores, write_json
 from worker.errors import Canceled, PipelineError, Warning_
 from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
-from worker.gaussians.backends import CamT, l1_ssim_loss, pick_backend, render
+from worker.gaussians.backends import BLUR, CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.poses import PoseRefiner
 from worker.scene import Camera, Scene, hold_out_validation, load_image
@@ -589,11 +589,19 @@ class Trainer:
         self.opt.v["opacities"].zero_()
 
     # -- evaluation
+    def camt(self, cam: Camera, scale: float = 1.0) -> CamT:
+        """`cam` (already at `scale` of the full resolution) for rendering, its dilation scaled with it where
+        scale_blur is on."""
+        ct = CamT.from_camera(cam, self.dev)
+        if self.cfg.scale_blur and scale < 1.0:
+            ct.blur = BLUR * scale * scale
+        return ct
+
     @torch.no_grad()
-    def render_np(self, cam: Camera, sh_degree: int | None = None) -> np.ndarray:
+    def render_np(self, cam: Camera, sh_degree: int | None = None, scale: float = 1.0) -> np.ndarray:
         bg = _bg_tensor("white" if self.bg_name == "white" else "black", self.gen) if self.bg_name != "random" \
             else torch.zeros(3)
-        img, _ = render(self.params, CamT.from_camera(cam, self.dev), self.backend, bg.to(self.dev),
+        img, _ = render(self.params, self.camt(cam, scale), self.backend, bg.to(self.dev),
                         self.sh_degree(self.frac()) if sh_degree is None else sh_degree)
         return img.clamp(0, 1).cpu().numpy()
 
@@ -608,7 +616,7 @@ class Trainer:
             if scale not in self.eval_views.cache:
                 self.eval_views.preload([scale])
             cams, gts = self.eval_views.level(scale)
-        return float(np.mean([psnr(torch.from_numpy(self.render_np(c, sh_degree)), gt)
+        return float(np.mean([psnr(torch.from_numpy(self.render_np(c, sh_degree, scale)), gt)
                               for c, gt in zip(cams, gts, strict=True)]))
 
     def eval_subset(self) -> float | None:
@@ -830,7 +838,7 @@ class Trainer:
         sh0 = torch.zeros_like(p["sh0"]).requires_grad_(True)  # colour 0.5 everywhere: no clamp is active
         acc = torch.zeros(self.n)
         for i in picks:
-            camt = CamT.from_camera(cams[i], self.dev)
+            camt = self.camt(cams[i], scale)
             pv = self.poses.moved(i, p, grad=False)[0] if self.poses is not None else p
             img, _ = render({**pv, "sh0": sh0}, camt, self.backend, torch.zeros(3, device=self.dev), 0)
             img[..., 0].sum().backward()
@@ -1011,7 +1019,7 @@ class Trainer:
                 self.pyrng.shuffle(self.perm)
             i = self.perm.pop()
             cam, gt = cams[i], imgs[i].to(self.dev)
-            camt = CamT.from_camera(cam, self.dev)
+            camt = self.camt(cam, scale)
             bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
             self.opt.lrs.update(self._lrs(f))
         deg = self.sh_degree(f)
