@@ -92,7 +92,8 @@ class GaussiansConfig:
     # grow_window held-out evaluations, all made while training at one reduced scale, the full-resolution
     # PSNR gained < res_switch_db a round (res_switch in metrics.json). Trained at half resolution, fox's
     # full-resolution PSNR climbed with it (26.0 to 28.6 dB), lego's stayed at 25 dB while its half-resolution
-    # PSNR climbed from 28.6 to 34.6: lego's cheap steps were wasted, fox's were not. The bar is 0 (the
+    # PSNR climbed from 28.6 to 34.6: lego's cheap steps were wasted, fox's were not (that was the fixed
+    # dilation, scale_blur above: with it scaled lego's full-resolution PSNR climbs too). The bar is 0 (the
     # full-resolution PSNR fell over the window): lego's window fell 0.25 dB, fox's gained +0.09 at worst,
     # and a bar of 0.05 a round switched a fox run at that window (29.52 dB against 30.36 and 30.89)
     # True: a view rendered at a fraction s of the full resolution dilates each gaussian by 0.3·s² px² instead
@@ -185,9 +186,9 @@ PRESETS: dict[str, GaussiansConfig] = {
     # sized from the scene's views: 1,400 gaussians and 6 s of training a view (fox, 43 views: 60k, 258 s;
     # lego, 100: 140k, 600 s), capped at 840 s. Balanced's schedule in that time, but at half resolution
     # until 0.7 of it: fox at 60k in 270 s scored 30.90 dB against 30.32 with full resolution from 0.45
-    # (docs/benchmarks/suites/README.md, session 18), and lego at 140k in 600 s 32.52, its full-resolution
-    # PSNR flat at 25 dB while it trained at half: full resolution comes early where two rounds at half
-    # resolution lose PSNR at full resolution. Growth stops early where two rounds together gain
+    # (docs/benchmarks/suites/README.md, session 18). Full resolution comes early where two rounds at half
+    # resolution lose PSNR at full resolution (lego did, before the dilation scaled with the view; since
+    # then, session 19, no run has switched). Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
     # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90,
     # 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest
