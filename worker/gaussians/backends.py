@@ -46,7 +46,7 @@ class CamT:
     height: int
     # screen-space dilation (px², added to the 2D covariance, as 3DGS's 0.3). A view rendered at a fraction s of
     # the full resolution takes 0.3·s² so that a gaussian covers the same share of the image at every scale:
-    # with 0.3 at half resolution, what lego learnt there scored 25 dB at full resolution against 34.6 at half
+    # with 0.3 at half resolution, lego trained there read 24.8 dB at full resolution against 34.6 at half
     blur: float = BLUR
 
     @classmethod

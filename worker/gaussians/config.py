@@ -88,6 +88,12 @@ class GaussiansConfig:
     resolution: int = 0
     max_side: int = 1600
     res_schedule: tuple[tuple[float, float], ...] = ((0.0, 0.25), (0.08, 0.5), (0.25, 1.0))
+    # True: a view rendered at a fraction s of the full resolution dilates each gaussian by 0.3·s² px² instead
+    # of 0.3 (backends.CamT.blur), so a gaussian covers the same share of the view at every scale and what is
+    # learnt at reduced resolution holds at full resolution. A fixed 0.3 px² at half resolution is 1.2 px² of
+    # the full view, so the gaussians shrank to fit it: lego at half resolution read 25.1 dB at full resolution
+    # against 33.0 at half after 229 s, and 31.1 against 35.2 with the dilation scaled (session 19)
+    scale_blur: bool = True
     # True: full resolution comes early once steps below it stop paying where it counts: over the last
     # grow_window held-out evaluations, all made while training at one reduced scale, the full-resolution
     # PSNR gained < res_switch_db a round (res_switch in metrics.json). Trained at half resolution, fox's
@@ -96,12 +102,6 @@ class GaussiansConfig:
     # dilation, scale_blur above: with it scaled lego's full-resolution PSNR climbs too). The bar is 0 (the
     # full-resolution PSNR fell over the window): lego's window fell 0.25 dB, fox's gained +0.09 at worst,
     # and a bar of 0.05 a round switched a fox run at that window (29.52 dB against 30.36 and 30.89)
-    # True: a view rendered at a fraction s of the full resolution dilates each gaussian by 0.3·s² px² instead
-    # of 0.3 (backends.CamT.blur), so a gaussian covers the same share of the view at every scale and what is
-    # learnt at reduced resolution holds at full resolution. A fixed 0.3 px² at half resolution is 1.2 px² of
-    # the full view, so the gaussians shrank to fit it: lego at half resolution read 25.1 dB at full resolution
-    # against 33.0 at half after 229 s, and 31.1 against 35.2 with the dilation scaled (session 19)
-    scale_blur: bool = True
     early_full_res: bool = False
     res_switch_db: float = 0.0
     # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
