@@ -154,7 +154,7 @@ def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
 
 def test_a_view_at_half_resolution_with_its_dilation_scaled_is_the_full_view_averaged_down(ext):
     """A gaussian dilated by 0.3 px² at every resolution covers four times the share of a half-resolution view
-    that it covers of the full one, so what is fit at half resolution is too fine at full (lego: 25 dB at full
+    that it covers of the full one, so what is fit at half resolution is too fine at full (lego: 24.8 dB at full
     resolution against 34.6 at half). With the dilation scaled by s² (CamT.blur), the half-resolution render
     is the full one averaged down, to the error of point sampling."""
     full_cam = B.CamT(_cam(96, 80).viewmat, 90.0, 92.0, 48.5, 39.5, 96, 80)
@@ -659,6 +659,7 @@ def test_views_trained_and_judged_below_full_resolution_take_the_scaled_dilation
         tr.train_step(0.6)  # full
         tr.subset_psnr(scale=0.5)
         tr.subset_psnr()
+        tr.contributions(0.5)
     full = scene.train[0].width
     half = [b for on, w, b in seen if on and w < full]
     assert half and all(b == pytest.approx(0.075) for b in half)

@@ -102,7 +102,7 @@ def eval_sh(degree: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
 
 
 def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-            cam: CamT, near: float = 0.01, blur: float = 0.3):
+            cam: CamT, near: float = 0.01, blur: float = BLUR):
     """EWA projection. scales are linear (not log), opacities in [0,1].
 
     Returns means2d [N,2] (pixels), conics [N,3] (a, b, c of the inverse 2D covariance), depths [N],
