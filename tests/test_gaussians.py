@@ -634,6 +634,70 @@ def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(
     assert not make_config("balanced").early_full_res
 
 
+def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, datasets):
+    """auto's time is an estimate from the views: at the first window of two full-resolution evaluations it
+    is decided once whether the run gets extend_to × it (under max_seconds), the rest of the schedules
+    stretched over the new end, continuous where the decision falls; a resumed run keeps the decision."""
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
+    cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
+    assert cfg.extend_db == 0.1 and cfg.extend_to == 1.4
+    assert make_config("balanced").extend_db == 0 and make_config("quality").extend_db == 0
+
+    def trainer():
+        tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+        tr.fresh()
+        return tr
+
+    def point(t, full, scale):
+        return {"t": t, "psnr": full, "judge_psnr": full + 3, "judge_scale": scale, "n_gaussians": 500}
+
+    tr = trainer()
+    planned = tr.max_seconds
+    assert planned == pytest.approx(3 * cfg.seconds_per_view)
+    t_full = cfg.res_schedule[-1][0] * planned  # the schedule's switch to full resolution
+    t1, t2 = t_full + 1.0, t_full + 2.0
+    # half resolution, or a window across the switch: nothing decided, however much it gained
+    tr.curve = [point(1.0, 20.0, 0.5), point(2.0, 25.0, 0.5)]
+    tr._gate_time(2.0 / planned)
+    tr.curve = [point(t_full - 1, 20.0, 0.5), point(t1, 25.0, 1.0)]
+    tr._gate_time(t1 / planned)
+    assert tr.extension is None and tr.max_seconds == planned
+    # a flat first full-resolution window (fox's): the planned time stands, and that was the decision
+    tr.curve += [point(t2, 25.05, 1.0)]
+    tr._gate_time(t2 / planned)
+    assert tr.extension == {"extended": False, "gain_db": pytest.approx(0.05), "bar_db": 0.1, "t": t2,
+                            "frac": pytest.approx(t2 / planned), "planned": pytest.approx(planned)}
+    tr.curve += [point(t2 + 1, 26.0, 1.0)]
+    tr._gate_time((t2 + 1) / planned)
+    assert not tr.extension["extended"] and tr.max_seconds == planned
+    # still climbing (lego's +0.41 dB): 1.4× the time, the clock continuous at the decision and 1 at the end
+    tr = trainer()
+    tr.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
+    tr.elapsed = t2
+    f0 = tr.frac()
+    tr._gate_time(f0)
+    ext = tr.extension
+    assert ext["extended"] and ext["until"] == pytest.approx(1.4 * planned) and tr.max_seconds == ext["until"]
+    assert tr.frac() == pytest.approx(f0)
+    tr.elapsed = (t2 + ext["until"]) / 2
+    assert tr.frac() == pytest.approx(f0 + (1 - f0) / 2)
+    tr.elapsed = ext["until"]
+    assert tr.frac() == pytest.approx(1.0)
+    st = tr.state()
+    resumed = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    resumed.load(st)
+    assert resumed.extension == ext and resumed.max_seconds == ext["until"]
+    # never past the cap, and no estimate to correct where a time was asked for
+    capped = Trainer(scene, tmp_path, make_config("auto", {"init_points": "random", "max_seconds": 20}),
+                     StageContext(out_dir=tmp_path))
+    capped.fresh()
+    capped.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
+    capped._gate_time(0.9)
+    assert capped.extension is None and capped.max_seconds == 20
+
+
 def test_views_trained_and_judged_below_full_resolution_take_the_scaled_dilation(tmp_path, datasets,
                                                                                monkeypatch):
     """The trainer renders a view at scale s with 0.3·s² px² of dilation (the training steps, the held-out

@@ -17,6 +17,12 @@ class GaussiansConfig:
     # sooner more training fits them and not the scene (fox, 43 views: quality's 1800 s scored 0.3 dB under
     # balanced's 540 s; lego, 100 views: 1.7 dB over)
     seconds_per_view: float = 0.0
+    # > 0 (with seconds_per_view): the views' time is an estimate, so at the first window of two held-out
+    # evaluations both at full resolution, a run whose PSNR there still gained >= extend_db gets extend_to ×
+    # its planned time (never past max_seconds), the rest of its schedules stretched over it; the plateau rule
+    # still stops it. One decision a run (extension in metrics.json)
+    extend_db: float = 0.0
+    extend_to: float = 1.4
     max_gaussians: int = 0  # 0 = from the scene: budget_factor × SfM points, clamped to [min, max]_budget
     budget_factor: float = 10.0
     min_budget: int = 20_000
@@ -188,13 +194,16 @@ PRESETS: dict[str, GaussiansConfig] = {
     # until 0.7 of it: fox at 60k in 270 s scored 30.90 dB against 30.32 with full resolution from 0.45
     # (docs/benchmarks/suites/README.md, session 18). Full resolution comes early where two rounds at half
     # resolution lose PSNR at full resolution (lego did, before the dilation scaled with the view; since
-    # then, session 19, no run has switched). Growth stops early where two rounds together gain
+    # then, session 19, no run has switched). The views' time is checked once, at the first window of two
+    # full-resolution evaluations: 0.1 dB or more gained there gets 1.4× the time (≤ 840 s; lego gained 0.30
+    # and trained 840 s, fox 0.05 and kept 258 s, session 20). Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
     # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90,
     # 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest
     # tunes the bands kept
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=840.0, seconds_per_view=6.0, budget_per_view=1400.0, min_budget=20_000,
+        preset="auto", max_seconds=840.0, seconds_per_view=6.0, extend_db=0.1, extend_to=1.4,
+        budget_per_view=1400.0, min_budget=20_000,
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         judge_res="train", eval_before_densify=True, eval_from="train", early_full_res=True,
         sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
@@ -206,8 +215,9 @@ PRESETS: dict[str, GaussiansConfig] = {
 OPTIONS: list[dict[str, Any]] = [
     {"name": "preset", "type": "choice", "default": "balanced", "choices": list(PRESETS), "min": None,
      "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (sized from "
-                          "the scene's views: 6 s and 1,400 gaussians a view, ≤ 14 min; grows while held-out "
-                          "PSNR improves, stops at a plateau)."},
+                          "the scene's views: 6 s and 1,400 gaussians a view, 1.4× the time where held-out PSNR "
+                          "still climbs at full resolution, ≤ 14 min; grows while held-out PSNR improves, stops "
+                          "at a plateau)."},
     {"name": "max_seconds", "type": "float", "default": None, "min": 5, "max": 86_400, "choices": None,
      "help": "Training wall-time budget in seconds (overrides the preset's)."},
     {"name": "max_gaussians", "type": "int", "default": None, "min": 1_000, "max": 10_000_000,

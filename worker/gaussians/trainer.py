@@ -364,6 +364,9 @@ class Trainer:
         self.rejoined: dict[str, Any] | None = None
         # where full resolution came early (early_full_res), or None
         self.res_switch: dict[str, Any] | None = None
+        # the time-budget decision (extend_db): {"extended": bool, ...}; where extended, t/frac/until remap the
+        # clock from that point to the new end
+        self.extension: dict[str, Any] | None = None
         # auto: known poses whose triangulated points show them off. The points are evidence even where too
         # few were found to start from (poses off by 2° triangulate fewer); none at all: no evidence, no refining
         tri = self.init if "mean_reproj_error" in self.init else (self.init.get("triangulation") or {})
@@ -404,6 +407,10 @@ class Trainer:
         is compressed into the window."""
         if self.refine is not None:
             t0, f0, t1 = self.refine
+            return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
+        ext = self.extension
+        if ext is not None and ext.get("extended"):
+            t0, f0, t1 = ext["t"], ext["frac"], ext["until"]
             return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
         f = self.elapsed / max(self.max_seconds, 1e-9)
         if self.cfg.max_steps:
@@ -489,6 +496,7 @@ class Trainer:
                 "compaction": self.compaction,
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
                 "view_loss": self.view_loss, "rejoined": self.rejoined, "res_switch": self.res_switch,
+                "extension": self.extension,
                 "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
@@ -518,6 +526,9 @@ class Trainer:
         self.view_loss = dict(st.get("view_loss") or {})
         self.rejoined = st.get("rejoined")  # the views themselves are appended once the images are loaded
         self.res_switch = st.get("res_switch")
+        self.extension = st.get("extension")
+        if self.extension and self.extension.get("extended"):
+            self.max_seconds = float(self.extension["until"])
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
@@ -702,6 +713,8 @@ class Trainer:
                     self._gate_growth(f)
                 if cfg.early_full_res:
                     self._gate_resolution(f)
+                if cfg.extend_db > 0:
+                    self._gate_time(f)
                 if cfg.early_stop and self._plateau(f):
                     stopped = "plateau"
                     break
@@ -815,6 +828,33 @@ class Trainer:
         if gain < c.res_switch_db * w:
             self.res_switch = {"t": last[-1]["t"], "step": self.step, "frac": round(f, 4), "gain_db": round(gain, 4),
                                "from_scale": next(iter(scales)), "window": w}
+
+    def _gate_time(self, f: float) -> None:
+        """Decides once whether the planned time (seconds_per_view) is enough: at the first window of two
+        held-out evaluations both at full resolution (the output's; a window across the switch to it reads the
+        switch), a gain of extend_db or more means the model is still being made, not polished, and the run
+        gets extend_to × its planned time (at most max_seconds), the rest of every schedule (learning rate,
+        SH) stretched over it. Lego's window gained 0.30 dB, and its 840 s scored 33.28 dB against 32.67 in the
+        planned 600 (paired, session 20); fox's gained 0.05 and it kept its 258 s."""
+        c = self.cfg
+        if self.extension is not None or self.refine is not None or self._val_trained or len(self.curve) < 2:
+            return
+        if c.seconds_per_view <= 0 or self.max_seconds >= c.max_seconds:
+            return  # no estimate to correct, or it is the cap already
+        prev, cur = self.curve[-2], self.curve[-1]
+        if not all(x.get("judge_scale", self.res_scale(x["t"] / max(self.max_seconds, 1e-9))) >= 1.0 and x["t"] > 0
+                   for x in (prev, cur)) \
+                or self.res_scale(f) < 1.0:
+            return
+        gain = cur["psnr"] - prev["psnr"]
+        ext: dict[str, Any] = {"extended": gain >= c.extend_db, "gain_db": round(gain, 4), "bar_db": c.extend_db,
+                               "t": cur["t"], "frac": round(f, 6), "planned": round(self.max_seconds, 3)}
+        if ext["extended"]:
+            ext["until"] = round(min(c.max_seconds, c.extend_to * self.max_seconds), 3)
+            self.max_seconds = ext["until"]
+            self.ctx.emit("log", {"message": f"held-out PSNR still rising ({gain:+.2f} dB a window): training "
+                                             f"time {ext['planned']:.0f} s -> {ext['until']:.0f} s"})
+        self.extension = ext
 
     def _start_refine(self, f: float, t: float) -> None:
         """Growth stopped paying, so the model has the capacity the scene needs and what is left is polish:
@@ -1105,7 +1145,7 @@ class Trainer:
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
             "init": self.init, "val_views": self.val_views, "val_rejoined": self.rejoined,
-            "res_switch": self.res_switch,
+            "res_switch": self.res_switch, "extension": self.extension,
             "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
             "pose_refine": {"mode": cfg.pose_refine, "refined": self.poses is not None,
                             "reproj_px": self.pose_reproj_px,
