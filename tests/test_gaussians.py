@@ -658,6 +658,10 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     assert planned == pytest.approx(3 * cfg.seconds_per_view)
     t_full = cfg.res_schedule[-1][0] * planned  # the schedule's switch to full resolution
     t1, t2 = t_full + 1.0, t_full + 2.0
+    # while the count grows (full resolution early), nothing is decided
+    tr.curve = [point(1.0, 20.0, 1.0), point(2.0, 25.0, 1.0)]
+    tr._gate_time(0.9 * cfg.densify_until_frac)
+    assert tr.extension is None
     # half resolution, or a window across the switch: nothing decided, however much it gained
     tr.curve = [point(1.0, 20.0, 0.5), point(2.0, 25.0, 0.5)]
     tr._gate_time(2.0 / planned)

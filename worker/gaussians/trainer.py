@@ -841,6 +841,8 @@ class Trainer:
             return
         if c.seconds_per_view <= 0 or self.max_seconds >= c.max_seconds:
             return  # no estimate to correct, or it is the cap already
+        if not (self.growth["stopped"] or f >= c.densify_until_frac):
+            return  # while the count grows, a gain says more about the growth than about the time
         prev, cur = self.curve[-2], self.curve[-1]
         if not all(x.get("judge_scale", self.res_scale(x["t"] / max(self.max_seconds, 1e-9))) >= 1.0 and x["t"] > 0
                    for x in (prev, cur)) \
