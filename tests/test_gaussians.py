@@ -676,7 +676,7 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     tr.curve += [point(t2 + 1, 26.0, 1.0)]
     tr._gate_time((t2 + 1) / planned)
     assert not tr.extension["extended"] and tr.max_seconds == planned
-    # still climbing (lego's +0.41 dB): 1.4× the time, the clock continuous at the decision and 1 at the end
+    # still climbing (lego's +0.21 and +0.30 dB): 1.4× the time, the clock continuous at the decision and 1 at the end
     tr = trainer()
     tr.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
     tr.elapsed = t2
@@ -693,13 +693,22 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     resumed = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     resumed.load(st)
     assert resumed.extension == ext and resumed.max_seconds == ext["until"]
-    # never past the cap, and no estimate to correct where a time was asked for
-    capped = Trainer(scene, tmp_path, make_config("auto", {"init_points": "random", "max_seconds": 20}),
+    # never past the cap
+    capped = Trainer(scene, tmp_path, make_config("auto", {"init_points": "random", "max_seconds": 20,
+                                                           "seconds_per_view": cfg.seconds_per_view}),
                      StageContext(out_dir=tmp_path))
     capped.fresh()
+    assert capped.max_seconds == pytest.approx(planned) and 1.4 * planned > 20
     capped.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
     capped._gate_time(0.9)
-    assert capped.extension is None and capped.max_seconds == 20
+    assert capped.extension["until"] == 20 and capped.max_seconds == 20
+    # and no estimate to correct where a time was asked for
+    asked = Trainer(scene, tmp_path, make_config("auto", {"init_points": "random", "max_seconds": 20}),
+                    StageContext(out_dir=tmp_path))
+    asked.fresh()
+    asked.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
+    asked._gate_time(0.9)
+    assert asked.extension is None and asked.max_seconds == 20
 
 
 def test_views_trained_and_judged_below_full_resolution_take_the_scaled_dilation(tmp_path, datasets,
