@@ -405,12 +405,11 @@ class Trainer:
     def frac(self) -> float:
         """Progress through the schedules, 0..1. In a refinement window (refine_frac) the rest of the schedule
         is compressed into the window."""
-        if self.refine is not None:
-            t0, f0, t1 = self.refine
-            return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
         ext = self.extension
-        if ext is not None and ext.get("extended"):
-            t0, f0, t1 = ext["t"], ext["frac"], ext["until"]
+        window = self.refine if self.refine is not None else \
+            (ext["t"], ext["frac"], ext["until"]) if ext is not None and ext.get("extended") else None
+        if window is not None:  # (start seconds, start frac, end seconds): the rest of the schedule runs to the end
+            t0, f0, t1 = window
             return min(1.0, f0 + (1.0 - f0) * (self.elapsed - t0) / max(t1 - t0, 1e-9))
         f = self.elapsed / max(self.max_seconds, 1e-9)
         if self.cfg.max_steps:
@@ -821,13 +820,17 @@ class Trainer:
         if self.res_switch is not None or len(self.curve) < w + 1 or self.res_scale(f) >= 1.0:
             return
         last = self.curve[-(w + 1):]
-        scales = {x.get("judge_scale", self.res_scale(x["t"] / max(self.max_seconds, 1e-9))) for x in last}
+        scales = {self._trained_scale(x) for x in last}
         if len(scales) > 1:  # a window across a change of training scale says nothing of either
             return
         gain = last[-1]["psnr"] - last[0]["psnr"]
         if gain < c.res_switch_db * w:
             self.res_switch = {"t": last[-1]["t"], "step": self.step, "frac": round(f, 4), "gain_db": round(gain, 4),
                                "from_scale": next(iter(scales)), "window": w}
+
+    def _trained_scale(self, point: dict[str, Any]) -> float:
+        """The resolution scale being trained at a curve point (recorded where judge_res is "train")."""
+        return point.get("judge_scale", self.res_scale(point["t"] / max(self.max_seconds, 1e-9)))
 
     def _gate_time(self, f: float) -> None:
         """Decides once whether the planned time (seconds_per_view) is enough: at the first window of two
@@ -844,9 +847,7 @@ class Trainer:
         if not (self.growth["stopped"] or f >= c.densify_until_frac):
             return  # while the count grows, a gain says more about the growth than about the time
         prev, cur = self.curve[-2], self.curve[-1]
-        if not all(x.get("judge_scale", self.res_scale(x["t"] / max(self.max_seconds, 1e-9))) >= 1.0 and x["t"] > 0
-                   for x in (prev, cur)) \
-                or self.res_scale(f) < 1.0:
+        if self.res_scale(f) < 1.0 or not all(self._trained_scale(x) >= 1.0 and x["t"] > 0 for x in (prev, cur)):
             return
         gain = cur["psnr"] - prev["psnr"]
         ext: dict[str, Any] = {"extended": gain >= c.extend_db, "gain_db": round(gain, 4), "bar_db": c.extend_db,
