@@ -71,10 +71,11 @@ def test_rasterizer_parity_image_and_gradients(ext, seed):
         assert _rel(a, b) < RTOL
 
 
-@pytest.mark.parametrize("deg", [0, 1, 3])
-def test_fused_render_parity_all_parameter_gradients(ext, deg):
+@pytest.mark.parametrize(("deg", "n"), [(0, 80), (1, 83), (3, 83), (3, 5)])
+def test_fused_render_parity_all_parameter_gradients(ext, deg, n):
+    """The native projection works on 8 gaussians a vector: counts that fill no block or leave a tail too."""
     cam = _cam()
-    P = _params(80, 3)
+    P = _params(n, 3)
     gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(1))
     res = {}
     for backend in ("cpu", "torch"):
@@ -85,6 +86,7 @@ def test_fused_render_parity_all_parameter_gradients(ext, deg):
         grads = {k: (v.grad if v.grad is not None else torch.zeros_like(v)) for k, v in ps.items()}
         res[backend] = (img.detach(), grads, bg.grad, info["visible"])
     a, b = res["cpu"], res["torch"]
+    assert a[3].sum() >= min(n, 20) // 2  # the view sees them
     assert torch.equal(a[3], b[3])
     assert torch.allclose(a[0], b[0], atol=1e-5)
     assert _rel(a[2], b[2]) < RTOL

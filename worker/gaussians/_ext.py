@@ -16,6 +16,7 @@ from worker.native import build_digest, build_extension, march_flags
 
 CSRC = Path(__file__).with_name("csrc")
 SOURCES = [CSRC / "raster.cpp", CSRC / "project.cpp", CSRC / "loss.cpp"]
+HEADERS = [CSRC / "simd.h"]  # in the build key, not compiled on their own
 _lock = threading.Lock()
 _module: ModuleType | None = None
 
@@ -31,7 +32,7 @@ def cache_root() -> Path:
 def build_spec() -> tuple[str, Path, list[str]]:
     """The extension's module name, build folder and compiler flags on this machine."""
     cflags = ["-O3", *march_flags(), "-fopenmp", "-ffp-contract=fast", "-fno-math-errno", "-std=c++17"]
-    digest = build_digest(SOURCES, cflags)
+    digest = build_digest(SOURCES + HEADERS, cflags)
     return f"photofield_gs_{digest}", cache_root() / digest, cflags
 
 

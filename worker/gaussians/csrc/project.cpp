@@ -6,6 +6,8 @@
 
 #include <omp.h>
 
+#include "simd.h"
+
 #include <algorithm>
 #include <cmath>
 #include <vector>
@@ -20,21 +22,6 @@ constexpr float SH_C2[5] = {1.0925484305920792f, -1.0925484305920792f, 0.3153915
                             -1.0925484305920792f, 0.5462742152960396f};
 constexpr float SH_C3[7] = {-0.5900435899266435f, 2.890611442640554f, -0.4570457994644658f, 0.3731763325901154f,
                             -0.4570457994644658f, 1.445305721320277f, -0.5900435899266435f};
-
-inline int sh_basis(int degree, float x, float y, float z, float* b) {
-  b[0] = SH_C0;
-  if (degree < 1) return 1;
-  b[1] = -SH_C1 * y; b[2] = SH_C1 * z; b[3] = -SH_C1 * x;
-  if (degree < 2) return 4;
-  const float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
-  b[4] = SH_C2[0] * xy; b[5] = SH_C2[1] * yz; b[6] = SH_C2[2] * (2 * zz - xx - yy); b[7] = SH_C2[3] * xz;
-  b[8] = SH_C2[4] * (xx - yy);
-  if (degree < 3) return 9;
-  b[9] = SH_C3[0] * y * (3 * xx - yy); b[10] = SH_C3[1] * xy * z; b[11] = SH_C3[2] * y * (4 * zz - xx - yy);
-  b[12] = SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy); b[13] = SH_C3[4] * x * (4 * zz - xx - yy);
-  b[14] = SH_C3[5] * z * (xx - yy); b[15] = SH_C3[6] * x * (xx - 3 * yy);
-  return 16;
-}
 
 struct Cam {
   float R[9], t[3], campos[3];
@@ -61,18 +48,82 @@ Cam make_cam(const torch::Tensor& viewmat, double fx, double fy, double cx, doub
   return c;
 }
 
-inline void quat_rot(const float* q, float* Rq, float* qn) {
-  const float nrm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
-  const float w = q[0] / nrm, x = q[1] / nrm, y = q[2] / nrm, z = q[3] / nrm;
+// 8 consecutive rows from i0, clamped to n - 1 (a tail block repeats its last row; only rows < n are stored)
+inline int rows8(int64_t i0, int64_t n, int64_t* row) {
+  for (int l = 0; l < 8; ++l) row[l] = std::min(i0 + l, n - 1);
+  return static_cast<int>(std::min<int64_t>(8, n - i0));
+}
+
+inline int sh_basis8(int degree, v8f x, v8f y, v8f z, v8f* b) {
+  b[0] = splat(SH_C0);
+  if (degree < 1) return 1;
+  b[1] = -SH_C1 * y; b[2] = SH_C1 * z; b[3] = -SH_C1 * x;
+  if (degree < 2) return 4;
+  const v8f xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+  b[4] = SH_C2[0] * xy; b[5] = SH_C2[1] * yz; b[6] = SH_C2[2] * (2.f * zz - xx - yy); b[7] = SH_C2[3] * xz;
+  b[8] = SH_C2[4] * (xx - yy);
+  if (degree < 3) return 9;
+  b[9] = SH_C3[0] * y * (3.f * xx - yy); b[10] = SH_C3[1] * xy * z; b[11] = SH_C3[2] * y * (4.f * zz - xx - yy);
+  b[12] = SH_C3[3] * z * (2.f * zz - 3.f * xx - 3.f * yy); b[13] = SH_C3[4] * x * (4.f * zz - xx - yy);
+  b[14] = SH_C3[5] * z * (xx - yy); b[15] = SH_C3[6] * x * (xx - 3.f * yy);
+  return 16;
+}
+
+// unit view directions from the camera centre to 8 means
+inline void view_dirs8(const Cam& cam, v8f px, v8f py, v8f pz, v8f& dx, v8f& dy, v8f& dz) {
+  dx = px - cam.campos[0]; dy = py - cam.campos[1]; dz = pz - cam.campos[2];
+  const v8f dn = vmax(vsqrt(dx * dx + dy * dy + dz * dz), splat(1e-9f));
+  dx /= dn; dy /= dn; dz /= dn;
+}
+
+inline void quat_rot8(v8f q0, v8f q1, v8f q2, v8f q3, v8f* Rq, v8f* qn) {
+  const v8f nrm = vmax(vsqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), splat(1e-12f));
+  const v8f w = q0 / nrm, x = q1 / nrm, y = q2 / nrm, z = q3 / nrm;
   qn[0] = w; qn[1] = x; qn[2] = y; qn[3] = z;
-  Rq[0] = 1 - 2 * (y * y + z * z); Rq[1] = 2 * (x * y - w * z); Rq[2] = 2 * (x * z + w * y);
-  Rq[3] = 2 * (x * y + w * z); Rq[4] = 1 - 2 * (x * x + z * z); Rq[5] = 2 * (y * z - w * x);
-  Rq[6] = 2 * (x * z - w * y); Rq[7] = 2 * (y * z + w * x); Rq[8] = 1 - 2 * (x * x + y * y);
+  Rq[0] = 1.f - 2.f * (y * y + z * z); Rq[1] = 2.f * (x * y - w * z); Rq[2] = 2.f * (x * z + w * y);
+  Rq[3] = 2.f * (x * y + w * z); Rq[4] = 1.f - 2.f * (x * x + z * z); Rq[5] = 2.f * (y * z - w * x);
+  Rq[6] = 2.f * (x * z - w * y); Rq[7] = 2.f * (y * z + w * x); Rq[8] = 1.f - 2.f * (x * x + y * y);
+}
+
+// The shared front of both passes for 8 gaussians: camera-space point, the clamped Jacobian times the view's
+// rotation (JW), the rotation, scales and M = JW Rq diag(s), the 2D covariance's (a, b, c).
+struct Ewa8 {
+  v8f x, y, z, iz, u, v, uc, vc, JW[6], Rq[9], qn[4], s[3], M[6], a, b, c;
+};
+
+inline Ewa8 ewa8(const Cam& cam, v8f px, v8f py, v8f pz, const v8f* q, const v8f* ls) {
+  Ewa8 e;
+  const float* R = cam.R;
+  e.x = R[0] * px + R[1] * py + R[2] * pz + cam.t[0];
+  e.y = R[3] * px + R[4] * py + R[5] * pz + cam.t[1];
+  e.z = R[6] * px + R[7] * py + R[8] * pz + cam.t[2];
+  const v8f zc = vmax(e.z, splat(cam.near));  // the backward pass only sees visible gaussians: z > near
+  e.iz = 1.f / zc;
+  e.u = e.x * e.iz; e.v = e.y * e.iz;
+  e.uc = vmin(vmax(e.u, splat(-cam.lx0)), splat(cam.lx1));
+  e.vc = vmin(vmax(e.v, splat(-cam.ly0)), splat(cam.ly1));
+  const v8f J00 = cam.fx * e.iz, J02 = -cam.fx * e.uc * e.iz, J11 = cam.fy * e.iz, J12 = -cam.fy * e.vc * e.iz;
+  for (int j = 0; j < 3; ++j) {
+    e.JW[j] = J00 * R[j] + J02 * R[6 + j];
+    e.JW[3 + j] = J11 * R[3 + j] + J12 * R[6 + j];
+  }
+  quat_rot8(q[0], q[1], q[2], q[3], e.Rq, e.qn);
+  for (int j = 0; j < 3; ++j) e.s[j] = vexp(ls[j]);
+  for (int r = 0; r < 2; ++r)
+    for (int j = 0; j < 3; ++j)
+      e.M[3 * r + j] = (e.JW[3 * r] * e.Rq[j] + e.JW[3 * r + 1] * e.Rq[3 + j] + e.JW[3 * r + 2] * e.Rq[6 + j]) *
+                       e.s[j];
+  e.a = e.M[0] * e.M[0] + e.M[1] * e.M[1] + e.M[2] * e.M[2] + cam.blur;
+  e.b = e.M[0] * e.M[3] + e.M[1] * e.M[4] + e.M[2] * e.M[5];
+  e.c = e.M[3] * e.M[3] + e.M[4] * e.M[4] + e.M[5] * e.M[5] + cam.blur;
+  return e;
 }
 
 }  // namespace
 
-// -> means2d [N,2], conics [N,3], colors [N,3], opacities [N], depths [N], extents [N,2]
+// -> means2d [N,2], conics [N,3], colors [N,3], opacities [N], depths [N], extents [N,2]. Eight gaussians at a
+// time, one per vector lane: the scalar loop took 7.3 ms a step (forward) and 10.1 (backward) of lego `auto`'s
+// ~104 at 139k gaussians (session 20's profile).
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales,
                                            torch::Tensor opacity_logits, torch::Tensor sh0, torch::Tensor shN,
                                            int64_t sh_degree, torch::Tensor viewmat, double fx, double fy,
@@ -90,6 +141,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   auto op = torch::empty({n}, torch::kFloat32);
   auto dep = torch::empty({n}, torch::kFloat32);
   auto ext = torch::empty({n, 2}, torch::kFloat32);
+  if (n == 0) return {m2, cn, col, op, dep, ext};
   const float* P = means.data_ptr<float>();
   const float* Q = quats.data_ptr<float>();
   const float* LS = log_scales.data_ptr<float>();
@@ -102,60 +154,42 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
   float* pop = op.data_ptr<float>();
   float* pdep = dep.data_ptr<float>();
   float* pext = ext.data_ptr<float>();
-#pragma omp parallel for schedule(dynamic, 2048) num_threads(threads())
-  for (int64_t i = 0; i < n; ++i) {
-    const float* p = P + 3 * i;
-    const float* R = cam.R;
-    const float x = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + cam.t[0];
-    const float y = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + cam.t[1];
-    const float z = R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + cam.t[2];
-    const float zc = std::max(z, cam.near);
-    const float u = x / zc, v = y / zc;
-    pm2[2 * i] = cam.fx * u + cam.cx;
-    pm2[2 * i + 1] = cam.fy * v + cam.cy;
-    pdep[i] = z;
-    const float uc = std::min(std::max(u, -cam.lx0), cam.lx1);
-    const float vc = std::min(std::max(v, -cam.ly0), cam.ly1);
-    const float iz = 1.f / zc;
-    const float J00 = cam.fx * iz, J02 = -cam.fx * uc * iz, J11 = cam.fy * iz, J12 = -cam.fy * vc * iz;
-    // JW (2x3) = J @ R
-    float JW[6];
-    for (int j = 0; j < 3; ++j) {
-      JW[j] = J00 * R[j] + J02 * R[6 + j];
-      JW[3 + j] = J11 * R[3 + j] + J12 * R[6 + j];
-    }
-    float Rq[9], qn[4];
-    quat_rot(Q + 4 * i, Rq, qn);
-    const float s[3] = {std::exp(LS[3 * i]), std::exp(LS[3 * i + 1]), std::exp(LS[3 * i + 2])};
-    // M = JW @ Rq @ diag(s)
-    float M[6];
-    for (int r = 0; r < 2; ++r)
-      for (int j = 0; j < 3; ++j)
-        M[3 * r + j] = (JW[3 * r] * Rq[j] + JW[3 * r + 1] * Rq[3 + j] + JW[3 * r + 2] * Rq[6 + j]) * s[j];
-    const float a = M[0] * M[0] + M[1] * M[1] + M[2] * M[2] + cam.blur;
-    const float b = M[0] * M[3] + M[1] * M[4] + M[2] * M[5];
-    const float c = M[3] * M[3] + M[4] * M[4] + M[5] * M[5] + cam.blur;
-    const float det = std::max(a * c - b * b, 1e-12f);
-    pcn[3 * i] = c / det; pcn[3 * i + 1] = -b / det; pcn[3 * i + 2] = a / det;
-    const float o = 1.f / (1.f + std::exp(-OL[i]));
-    pop[i] = o;
-    const float k2 = 2.f * std::log(std::max(255.f * o, 1.f));
-    const float ex = std::sqrt(k2 * a), ey = std::sqrt(k2 * c);
-    const float mx = pm2[2 * i], my = pm2[2 * i + 1];
-    const bool ok = z > cam.near && o >= 1.f / 255.f && mx + ex > 0 && mx - ex < cam.W && my + ey > 0 &&
-                    my - ey < cam.H;
-    pext[2 * i] = ok ? ex : 0.f;
-    pext[2 * i + 1] = ok ? ey : 0.f;
-    // colour
-    float dx = p[0] - cam.campos[0], dy = p[1] - cam.campos[1], dz = p[2] - cam.campos[2];
-    const float dn = std::max(std::sqrt(dx * dx + dy * dy + dz * dz), 1e-9f);
-    dx /= dn; dy /= dn; dz /= dn;
-    float basis[16];
-    const int nb = sh_basis(deg, dx, dy, dz, basis);
+  const int64_t blocks = (n + 7) / 8;
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads())
+  for (int64_t blk = 0; blk < blocks; ++blk) {
+    int64_t row[8];
+    const int nl = rows8(8 * blk, n, row);
+    const v8f px = gather8(P, row, 3, 0), py = gather8(P, row, 3, 1), pz = gather8(P, row, 3, 2);
+    const v8f q[4] = {gather8(Q, row, 4, 0), gather8(Q, row, 4, 1), gather8(Q, row, 4, 2), gather8(Q, row, 4, 3)};
+    const v8f ls[3] = {gather8(LS, row, 3, 0), gather8(LS, row, 3, 1), gather8(LS, row, 3, 2)};
+    const Ewa8 e = ewa8(cam, px, py, pz, q, ls);
+    const v8f mx = cam.fx * e.u + cam.cx, my = cam.fy * e.v + cam.cy;
+    const v8f det = vmax(e.a * e.c - e.b * e.b, splat(1e-12f));
+    const v8f A = e.c / det, B = -e.b / det, C = e.a / det;
+    const v8f o = 1.f / (1.f + vexp(-gather8(OL, row, 1, 0)));
+    const v8f k2 = 2.f * vlog(vmax(255.f * o, splat(1.f)));
+    const v8f ex = vsqrt(k2 * e.a), ey = vsqrt(k2 * e.c);
+    const v8i ok = (e.z > cam.near) & (o >= 1.f / 255.f) & (mx + ex > 0.f) & (mx - ex < static_cast<float>(cam.W)) &
+                   (my + ey > 0.f) & (my - ey < static_cast<float>(cam.H));
+    const v8f exo = ok ? ex : splat(0.f), eyo = ok ? ey : splat(0.f);
+    v8f dx, dy, dz;
+    view_dirs8(cam, px, py, pz, dx, dy, dz);
+    v8f basis[16];
+    const int nb = sh_basis8(deg, dx, dy, dz, basis);
+    v8f rgb[3];
     for (int ch = 0; ch < 3; ++ch) {
-      float acc = basis[0] * S0[3 * i + ch];
-      for (int k = 1; k < nb; ++k) acc += basis[k] * SN[(i * K + (k - 1)) * 3 + ch];
-      pcol[3 * i + ch] = std::max(acc + 0.5f, 0.f);
+      v8f acc = basis[0] * gather8(S0, row, 3, ch);
+      for (int k = 1; k < nb; ++k) acc += basis[k] * gather8(SN, row, 3 * K, 3 * (k - 1) + ch);
+      rgb[ch] = vmax(acc + 0.5f, splat(0.f));
+    }
+    for (int l = 0; l < nl; ++l) {
+      const int64_t i = row[l];
+      pm2[2 * i] = mx[l]; pm2[2 * i + 1] = my[l];
+      pdep[i] = e.z[l];
+      pcn[3 * i] = A[l]; pcn[3 * i + 1] = B[l]; pcn[3 * i + 2] = C[l];
+      pop[i] = o[l];
+      pext[2 * i] = exo[l]; pext[2 * i + 1] = eyo[l];
+      pcol[3 * i] = rgb[0][l]; pcol[3 * i + 1] = rgb[1][l]; pcol[3 * i + 2] = rgb[2][l];
     }
   }
   return {m2, cn, col, op, dep, ext};
@@ -184,6 +218,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   auto gO = torch::empty({n}, torch::kFloat32);
   auto gS0 = torch::empty({n, 1, 3}, torch::kFloat32);
   auto gSN = torch::empty({n, K, 3}, torch::kFloat32);
+  if (n == 0) return {gP, gQ, gS, gO, gS0, gSN};
   const float* P = means.data_ptr<float>();
   const float* Q = quats.data_ptr<float>();
   const float* LS = log_scales.data_ptr<float>();
@@ -200,140 +235,118 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
   float* pgO = gO.data_ptr<float>();
   float* pgS0 = gS0.data_ptr<float>();
   float* pgSN = gSN.data_ptr<float>();
-#pragma omp parallel for schedule(dynamic, 2048) num_threads(threads())
-  for (int64_t i = 0; i < n; ++i) {
+  const int64_t blocks = (n + 7) / 8;
+  const v8f zero = splat(0.f);
+#pragma omp parallel for schedule(dynamic, 256) num_threads(threads())
+  for (int64_t blk = 0; blk < blocks; ++blk) {
+    int64_t row[8];
+    const int nl = rows8(8 * blk, n, row);
     // opacity (sigmoid) gets its gradient even when culled only through the rasterizer, which is 0 then
-    const float o = OP[i];
-    pgO[i] = GOP[i] * o * (1.f - o);
-    if (!(EXT[2 * i] > 0.f)) {
-      std::fill_n(pgP + 3 * i, 3, 0.f); std::fill_n(pgQ + 4 * i, 4, 0.f); std::fill_n(pgS + 3 * i, 3, 0.f);
-      std::fill_n(pgS0 + 3 * i, 3, 0.f); std::fill_n(pgSN + i * K * 3, K * 3, 0.f);
-      continue;
-    }
-    const float* p = P + 3 * i;
-    const float* R = cam.R;
+    const v8f o = gather8(OP, row, 1, 0);
+    const v8f g_o = gather8(GOP, row, 1, 0) * o * (1.f - o);
+    const v8i vis = gather8(EXT, row, 2, 0) > 0.f;
+    const v8f px = gather8(P, row, 3, 0), py = gather8(P, row, 3, 1), pz = gather8(P, row, 3, 2);
     // colour backward (direction has no gradient)
-    {
-      float dx = p[0] - cam.campos[0], dy = p[1] - cam.campos[1], dz = p[2] - cam.campos[2];
-      const float dn = std::max(std::sqrt(dx * dx + dy * dy + dz * dz), 1e-9f);
-      dx /= dn; dy /= dn; dz /= dn;
-      float basis[16];
-      const int nb = sh_basis(deg, dx, dy, dz, basis);
-      for (int ch = 0; ch < 3; ++ch) {
-        const float g = COL[3 * i + ch] > 0.f ? GCOL[3 * i + ch] : 0.f;
-        pgS0[3 * i + ch] = basis[0] * g;
-        for (int k = 1; k < nb; ++k) pgSN[(i * K + (k - 1)) * 3 + ch] = basis[k] * g;
-      }
-      std::fill(pgSN + (i * K + std::max(nb - 1, 0)) * 3, pgSN + (i + 1) * K * 3, 0.f);  // bands above the degree
-    }
-    const float x = R[0] * p[0] + R[1] * p[1] + R[2] * p[2] + cam.t[0];
-    const float y = R[3] * p[0] + R[4] * p[1] + R[5] * p[2] + cam.t[1];
-    const float z = R[6] * p[0] + R[7] * p[1] + R[8] * p[2] + cam.t[2];
-    const float iz = 1.f / z;
-    const float u = x * iz, v = y * iz;
-    const bool inx = u > -cam.lx0 && u < cam.lx1, iny = v > -cam.ly0 && v < cam.ly1;
-    const float uc = std::min(std::max(u, -cam.lx0), cam.lx1);
-    const float vc = std::min(std::max(v, -cam.ly0), cam.ly1);
-    const float J00 = cam.fx * iz, J02 = -cam.fx * uc * iz, J11 = cam.fy * iz, J12 = -cam.fy * vc * iz;
-    float JW[6];
-    for (int j = 0; j < 3; ++j) {
-      JW[j] = J00 * R[j] + J02 * R[6 + j];
-      JW[3 + j] = J11 * R[3 + j] + J12 * R[6 + j];
-    }
-    float Rq[9], qn[4];
-    quat_rot(Q + 4 * i, Rq, qn);
-    const float s[3] = {std::exp(LS[3 * i]), std::exp(LS[3 * i + 1]), std::exp(LS[3 * i + 2])};
-    float RS[9];  // Rq diag(s)
-    for (int r = 0; r < 3; ++r)
-      for (int j = 0; j < 3; ++j) RS[3 * r + j] = Rq[3 * r + j] * s[j];
-    float M[6];
-    for (int r = 0; r < 2; ++r)
-      for (int j = 0; j < 3; ++j)
-        M[3 * r + j] = JW[3 * r] * RS[j] + JW[3 * r + 1] * RS[3 + j] + JW[3 * r + 2] * RS[6 + j];
-    const float a = M[0] * M[0] + M[1] * M[1] + M[2] * M[2] + cam.blur;
-    const float b = M[0] * M[3] + M[1] * M[4] + M[2] * M[5];
-    const float c = M[3] * M[3] + M[4] * M[4] + M[5] * M[5] + cam.blur;
-    const float det_raw = a * c - b * b;
-    const float det = std::max(det_raw, 1e-12f);
-    const float A = c / det, B = -b / det, C = a / det;  // inverse covariance
+    v8f dx, dy, dz;
+    view_dirs8(cam, px, py, pz, dx, dy, dz);
+    v8f basis[16];
+    const int nb = sh_basis8(deg, dx, dy, dz, basis);
+    v8f gcol[3];
+    for (int ch = 0; ch < 3; ++ch) gcol[ch] = gather8(COL, row, 3, ch) > 0.f ? gather8(GCOL, row, 3, ch) : zero;
+    const v8f q[4] = {gather8(Q, row, 4, 0), gather8(Q, row, 4, 1), gather8(Q, row, 4, 2), gather8(Q, row, 4, 3)};
+    const v8f ls[3] = {gather8(LS, row, 3, 0), gather8(LS, row, 3, 1), gather8(LS, row, 3, 2)};
+    const Ewa8 e = ewa8(cam, px, py, pz, q, ls);
+    const v8f iz = e.iz;
+    const v8i inx = (e.u > -cam.lx0) & (e.u < cam.lx1), iny = (e.v > -cam.ly0) & (e.v < cam.ly1);
+    const v8f* M = e.M;
+    const v8f det_raw = e.a * e.c - e.b * e.b;
+    const v8f det = vmax(det_raw, splat(1e-12f));
+    const v8f A = e.c / det, B = -e.b / det, C = e.a / det;  // inverse covariance
     // dL/dSigma = -Sinv G Sinv with G = [[gA, gB/2], [gB/2, gC]]
-    const float gA = GC[3 * i], gB = 0.5f * GC[3 * i + 1], gC = GC[3 * i + 2];
-    float ga, gb, gc;
-    if (det_raw > 1e-12f) {
-      // X = Sinv G, then Y = X Sinv
-      const float X00 = A * gA + B * gB, X01 = A * gB + B * gC, X10 = B * gA + C * gB, X11 = B * gB + C * gC;
-      const float Y00 = X00 * A + X01 * B, Y01 = X00 * B + X01 * C, Y11 = X10 * B + X11 * C;
-      ga = -Y00; gc = -Y11; gb = -2.f * Y01;  // b appears at (0,1) and (1,0)
-    } else {
-      // det clamped: conic = (c, -b, a) / const
-      ga = GC[3 * i + 2] / det; gc = GC[3 * i] / det; gb = -GC[3 * i + 1] / det;
-    }
+    const v8f GC0 = gather8(GC, row, 3, 0), GC1 = gather8(GC, row, 3, 1), GC2 = gather8(GC, row, 3, 2);
+    const v8f gA = GC0, gB = 0.5f * GC1, gC = GC2;
+    const v8f X00 = A * gA + B * gB, X01 = A * gB + B * gC, X10 = B * gA + C * gB, X11 = B * gB + C * gC;
+    const v8f Y00 = X00 * A + X01 * B, Y01 = X00 * B + X01 * C, Y11 = X10 * B + X11 * C;
+    // det clamped: conic = (c, -b, a) / const
+    const v8i unclamped = det_raw > 1e-12f;
+    const v8f ga = unclamped ? -Y00 : GC2 / det, gc = unclamped ? -Y11 : GC0 / det;
+    const v8f gb = unclamped ? -2.f * Y01 : -GC1 / det;  // b appears at (0,1) and (1,0)
     // cov = M M^T: dL/dM = 2 Gs M with Gs = [[ga, gb/2], [gb/2, gc]]
-    float gM[6];
+    v8f gM[6];
     for (int j = 0; j < 3; ++j) {
       gM[j] = 2.f * ga * M[j] + gb * M[3 + j];
       gM[3 + j] = gb * M[j] + 2.f * gc * M[3 + j];
     }
-    // M = JW RS: dJW = gM RS^T, dRS = JW^T gM
-    float gJW[6];
+    // M = JW RS with RS = Rq diag(s): dJW = gM RS^T, dRS = JW^T gM
+    v8f RS[9];
+    for (int r = 0; r < 3; ++r)
+      for (int j = 0; j < 3; ++j) RS[3 * r + j] = e.Rq[3 * r + j] * e.s[j];
+    v8f gJW[6];
     for (int r = 0; r < 2; ++r)
       for (int k = 0; k < 3; ++k)
         gJW[3 * r + k] = gM[3 * r] * RS[3 * k] + gM[3 * r + 1] * RS[3 * k + 1] + gM[3 * r + 2] * RS[3 * k + 2];
-    float gRS[9];
+    v8f gRS[9];
     for (int k = 0; k < 3; ++k)
-      for (int j = 0; j < 3; ++j) gRS[3 * k + j] = JW[k] * gM[j] + JW[3 + k] * gM[3 + j];
-    // RS = Rq diag(s)
-    float gRq[9];
+      for (int j = 0; j < 3; ++j) gRS[3 * k + j] = e.JW[k] * gM[j] + e.JW[3 + k] * gM[3 + j];
+    v8f gRq[9], gls[3];
     for (int k = 0; k < 3; ++k)
-      for (int j = 0; j < 3; ++j) gRq[3 * k + j] = gRS[3 * k + j] * s[j];
-    for (int j = 0; j < 3; ++j) {
-      const float gs = gRS[j] * Rq[j] + gRS[3 + j] * Rq[3 + j] + gRS[6 + j] * Rq[6 + j];
-      pgS[3 * i + j] = gs * s[j];
-    }
+      for (int j = 0; j < 3; ++j) gRq[3 * k + j] = gRS[3 * k + j] * e.s[j];
+    for (int j = 0; j < 3; ++j) gls[j] = (gRS[j] * e.Rq[j] + gRS[3 + j] * e.Rq[3 + j] + gRS[6 + j] * e.Rq[6 + j]) * e.s[j];
     // quaternion
+    v8f gq[4];
     {
-      const float w = qn[0], qx = qn[1], qy = qn[2], qz = qn[3];
-      const float* G = gRq;
-      const float dw = 2.f * (-qz * G[1] + qy * G[2] + qz * G[3] - qx * G[5] - qy * G[6] + qx * G[7]);
-      const float dx = 2.f * (qy * G[1] + qz * G[2] + qy * G[3] - 2.f * qx * G[4] - w * G[5] + qz * G[6] +
-                              w * G[7] - 2.f * qx * G[8]);
-      const float dy = 2.f * (-2.f * qy * G[0] + qx * G[1] + w * G[2] + qx * G[3] + qz * G[5] - w * G[6] +
-                              qz * G[7] - 2.f * qy * G[8]);
-      const float dz = 2.f * (-2.f * qz * G[0] - w * G[1] + qx * G[2] + w * G[3] - 2.f * qz * G[4] +
-                              qy * G[5] + qx * G[6] + qy * G[7]);
-      const float* q = Q + 4 * i;
-      const float nrm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
-      const float dot = w * dw + qx * dx + qy * dy + qz * dz;
-      pgQ[4 * i] = (dw - w * dot) / nrm;
-      pgQ[4 * i + 1] = (dx - qx * dot) / nrm;
-      pgQ[4 * i + 2] = (dy - qy * dot) / nrm;
-      pgQ[4 * i + 3] = (dz - qz * dot) / nrm;
+      const v8f w = e.qn[0], qx = e.qn[1], qy = e.qn[2], qz = e.qn[3];
+      const v8f* G = gRq;
+      const v8f dw = 2.f * (-qz * G[1] + qy * G[2] + qz * G[3] - qx * G[5] - qy * G[6] + qx * G[7]);
+      const v8f dxq = 2.f * (qy * G[1] + qz * G[2] + qy * G[3] - 2.f * qx * G[4] - w * G[5] + qz * G[6] +
+                             w * G[7] - 2.f * qx * G[8]);
+      const v8f dyq = 2.f * (-2.f * qy * G[0] + qx * G[1] + w * G[2] + qx * G[3] + qz * G[5] - w * G[6] +
+                             qz * G[7] - 2.f * qy * G[8]);
+      const v8f dzq = 2.f * (-2.f * qz * G[0] - w * G[1] + qx * G[2] + w * G[3] - 2.f * qz * G[4] +
+                             qy * G[5] + qx * G[6] + qy * G[7]);
+      const v8f nrm = vmax(vsqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), splat(1e-12f));
+      const v8f dot = w * dw + qx * dxq + qy * dyq + qz * dzq;
+      gq[0] = (dw - w * dot) / nrm;
+      gq[1] = (dxq - qx * dot) / nrm;
+      gq[2] = (dyq - qy * dot) / nrm;
+      gq[3] = (dzq - qz * dot) / nrm;
     }
     // JW = J R: dJ = gJW R^T (only the non-zero entries of J matter)
-    const float gJ00 = gJW[0] * R[0] + gJW[1] * R[1] + gJW[2] * R[2];
-    const float gJ02 = gJW[0] * R[6] + gJW[1] * R[7] + gJW[2] * R[8];
-    const float gJ11 = gJW[3] * R[3] + gJW[4] * R[4] + gJW[5] * R[5];
-    const float gJ12 = gJW[3] * R[6] + gJW[4] * R[7] + gJW[5] * R[8];
+    const float* R = cam.R;
+    const v8f gJ00 = gJW[0] * R[0] + gJW[1] * R[1] + gJW[2] * R[2];
+    const v8f gJ02 = gJW[0] * R[6] + gJW[1] * R[7] + gJW[2] * R[8];
+    const v8f gJ11 = gJW[3] * R[3] + gJW[4] * R[4] + gJW[5] * R[5];
+    const v8f gJ12 = gJW[3] * R[6] + gJW[4] * R[7] + gJW[5] * R[8];
     // camera-space point gradient
-    float gx = GM[2 * i] * cam.fx * iz;
-    float gy = GM[2 * i + 1] * cam.fy * iz;
-    float gz = -(GM[2 * i] * cam.fx * u + GM[2 * i + 1] * cam.fy * v) * iz;
-    gz += -gJ00 * cam.fx * iz * iz - gJ11 * cam.fy * iz * iz;
+    const v8f GM0 = gather8(GM, row, 2, 0), GM1 = gather8(GM, row, 2, 1);
+    const v8f iz2 = iz * iz;
+    v8f gx = GM0 * cam.fx * iz;
+    v8f gy = GM1 * cam.fy * iz;
+    v8f gz = -(GM0 * cam.fx * e.u + GM1 * cam.fy * e.v) * iz;
+    gz += -gJ00 * cam.fx * iz2 - gJ11 * cam.fy * iz2;
     // J02 = -fx uc / z with uc = x / z when not clamped
-    if (inx) {
-      gx += -gJ02 * cam.fx * iz * iz;
-      gz += 2.f * gJ02 * cam.fx * uc * iz * iz;
-    } else {
-      gz += gJ02 * cam.fx * uc * iz * iz;
-    }
-    if (iny) {
-      gy += -gJ12 * cam.fy * iz * iz;
-      gz += 2.f * gJ12 * cam.fy * vc * iz * iz;
-    } else {
-      gz += gJ12 * cam.fy * vc * iz * iz;
-    }
+    gx += inx ? -gJ02 * cam.fx * iz2 : zero;
+    gz += (inx ? 2.f * gJ02 : gJ02) * cam.fx * e.uc * iz2;
+    gy += iny ? -gJ12 * cam.fy * iz2 : zero;
+    gz += (iny ? 2.f * gJ12 : gJ12) * cam.fy * e.vc * iz2;
     // world: p_c = R p + t
-    for (int j = 0; j < 3; ++j) pgP[3 * i + j] = R[j] * gx + R[3 + j] * gy + R[6 + j] * gz;
+    v8f gp[3];
+    for (int j = 0; j < 3; ++j) gp[j] = vis ? R[j] * gx + R[3 + j] * gy + R[6 + j] * gz : zero;
+    for (int j = 0; j < 3; ++j) gls[j] = vis ? gls[j] : zero;
+    for (int j = 0; j < 4; ++j) gq[j] = vis ? gq[j] : zero;
+    for (int l = 0; l < nl; ++l) {
+      const int64_t i = row[l];
+      pgO[i] = g_o[l];
+      for (int j = 0; j < 3; ++j) pgP[3 * i + j] = gp[j][l];
+      for (int j = 0; j < 4; ++j) pgQ[4 * i + j] = gq[j][l];
+      for (int j = 0; j < 3; ++j) pgS[3 * i + j] = gls[j][l];
+      float* sn = pgSN + i * K * 3;
+      const int kept = vis[l] ? nb : 0;  // SH rows written: none for the culled
+      for (int ch = 0; ch < 3; ++ch) pgS0[3 * i + ch] = kept ? basis[0][l] * gcol[ch][l] : 0.f;
+      for (int k = 1; k < kept; ++k)
+        for (int ch = 0; ch < 3; ++ch) sn[3 * (k - 1) + ch] = basis[k][l] * gcol[ch][l];
+      std::fill(sn + 3 * std::max(kept - 1, 0), sn + 3 * K, 0.f);  // bands above the degree
+    }
   }
   return {gP, gQ, gS, gO, gS0, gSN};
 }

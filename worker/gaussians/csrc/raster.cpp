@@ -11,9 +11,8 @@
 #include <torch/extension.h>
 
 #include <omp.h>
-#if defined(__AVX__)
-#include <immintrin.h>
-#endif
+
+#include "simd.h"
 
 #include <algorithm>
 #include <cmath>
@@ -169,16 +168,6 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
 
 }  // namespace
 
-// 8-wide float vectors (GCC/Clang vector extensions: AVX2 with -march=native/-mavx2, SSE pairs otherwise).
-typedef float v8f __attribute__((vector_size(32)));
-typedef int32_t v8i __attribute__((vector_size(32)));
-static inline v8f splat(float x) { return v8f{x, x, x, x, x, x, x, x}; }
-static inline v8i splati(int32_t x) { return v8i{x, x, x, x, x, x, x, x}; }
-static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
-static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
-static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
-static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
-
 // The lane sums of eight vectors, as one vector: {sum a, sum b, ..., sum h}. Ten one-vector sums were ~80
 // instructions a gaussian-tile pair in the backward pass; this is nine for eight of them.
 static inline v8f hsum8(v8f a, v8f b, v8f c, v8f d, v8f e, v8f f, v8f g, v8f h) {
@@ -189,23 +178,6 @@ static inline v8f hsum8(v8f a, v8f b, v8f c, v8f d, v8f e, v8f f, v8f g, v8f h) 
 #else
   return v8f{hsum(a), hsum(b), hsum(c), hsum(d), hsum(e), hsum(f), hsum(g), hsum(h)};
 #endif
-}
-
-// exp for x <= 0 (same polynomial as fast_exp)
-static inline v8f vexp(v8f x) {
-  x = vmax(x, splat(-87.0f));
-  const v8f y = x * 1.44269504088896341f + 0.5f;
-  const v8i fi = __builtin_convertvector(y + 128.0f, v8i) - 128;  // floor (argument is positive)
-  const v8f fn = __builtin_convertvector(fi, v8f);
-  const v8f r = x - fn * 0.693359375f + fn * 2.12194440e-4f;
-  v8f p = splat(1.9875691500e-4f);
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  return p * (v8f)((fi + 127) << 23);
 }
 
 constexpr int NV = NPIX / 8;  // vectors per tile: row r, half h -> 2 r + h
@@ -323,7 +295,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
           const int v = 2 * row + h;
           const v8f dx = pxh[h] - mx;
           const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
-          const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp(vmin(power, splat(0.f))));
+          const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp_le88(vmin(power, splat(0.f))));
           const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
           const v8f next_t = T[v] * (1.f - alpha);
           const v8i term = valid & (next_t <= T_MIN);
@@ -446,7 +418,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             const int v = 2 * row + hh;
             const v8f dx = pxh[hh] - mx;
             const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
-            const v8f ex = vexp(vmin(power, zero));
+            const v8f ex = vexp_le88(vmin(power, zero));
             const v8f raw = o * ex;
             const v8f alpha = vmin(splat(ALPHA_MAX), raw);
             const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
