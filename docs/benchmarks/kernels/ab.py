@@ -1,11 +1,12 @@
-"""Rasterizer and loss kernels of two source trees, interleaved in one process (min over repetitions).
+"""Projection, rasterizer and loss kernels of two source trees, interleaved in one process (min over repetitions).
 
-    python docs/benchmarks/kernels/ab.py --run RUN_DIR --roots /path/a,/path/b [--reps 5] [--threads 2]
+    python docs/benchmarks/kernels/ab.py --run RUN_DIR --roots /path/a,/path/b [--reps 5] [--threads 2] [--out F]
 
 Each root's worker/gaussians/csrc is built (cached by its sources) and loaded side by side. The model is RUN_DIR's
 model/ckpt.pt, projected once for 8 of its training views; every repetition times forward and backward of each
 root in turn on the same inputs, so a noisy shared machine slows both alike, and the minimum is reported. The
-fused loss is timed on random 200² and 400² images with SSIM on. The outputs of the roots are compared too.
+projection (EWA + SH) is timed on the same views, its backward on random output gradients; the fused loss on
+random 200² and 400² images with SSIM on. The outputs of the roots are compared too.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ from worker.gaussians import _ext  # noqa: E402
 
 def load(root: Path):
     srcs = [root / "worker/gaussians/csrc" / f for f in ("raster.cpp", "project.cpp", "loss.cpp")]
+    hdrs = sorted((root / "worker/gaussians/csrc").glob("*.h"))  # in the key, as _ext.build_spec has them
     _, _, cflags = _ext.build_spec()
-    digest = native.build_digest(srcs, cflags)
+    digest = native.build_digest(srcs + hdrs, cflags)
     return native.build_extension(f"photofield_gs_{digest}", srcs, _ext.cache_root() / digest, extra_cflags=cflags,
                                   extra_ldflags=["-fopenmp"])
 
@@ -39,6 +41,7 @@ def main() -> None:
     ap.add_argument("--roots", required=True)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="write the rows and the comparisons here as JSON")
     a = ap.parse_args()
     from worker.gaussians import backends as B
     from worker.scene import Scene
@@ -52,13 +55,18 @@ def main() -> None:
     st = torch.load(a.run / "model" / "ckpt.pt", map_location="cpu", weights_only=False)
     p = {k: v.detach() for k, v in st["params"].items()}
     deg = int(st.get("sh_degree", 3))
-    inputs = []
+    inputs, cams = [], []
+    params = (p["means"], p["quats"], p["scales"], p["opacities"], p["sh0"], p["shN"], deg)
     for c in scene.train[:: max(1, len(scene.train) // 8)][:8]:
         cam = B.CamT.from_camera(c)
         args = (cam.viewmat.contiguous(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, B.NEAR, B.BLUR)
-        proj = mods[0].project_forward(p["means"], p["quats"], p["scales"], p["opacities"], p["sh0"], p["shN"], deg,
-                                       *args)
+        proj = mods[0].project_forward(*params, *args)
         inputs.append((*proj, cam.width, cam.height))
+        cams.append(args)
+    n = int(p["means"].shape[0])
+    gen = torch.Generator().manual_seed(0)
+    proj_grads = [torch.randn(n, 2, generator=gen), torch.randn(n, 3, generator=gen), torch.randn(n, 3, generator=gen),
+                  torch.randn(n, generator=gen)]
     bg = torch.ones(3)
     grads = [torch.randn(h, w, 3, generator=torch.Generator().manual_seed(i)) * 0.01
              for i, (*_, w, h) in enumerate(inputs)]
@@ -78,6 +86,22 @@ def main() -> None:
                     first[j] = (img, g)
             best[j][0] = min(best[j][0], tf / len(inputs))
             best[j][1] = min(best[j][1], tb / len(inputs))
+    proj_best = [[float("inf")] * 2 for _ in mods]
+    proj_first = {}
+    for rep in range(a.reps):
+        for j, mod in enumerate(mods):
+            tf = tb = 0.0
+            for i, args in enumerate(cams):
+                t0 = time.perf_counter()
+                out = mod.project_forward(*params, *args)
+                t1 = time.perf_counter()
+                g = mod.project_backward(*params, *args, out[2], out[3], out[5], *proj_grads)
+                tf += t1 - t0
+                tb += time.perf_counter() - t1
+                if rep == 0 and i == 0:
+                    proj_first[j] = (out, g)
+            proj_best[j][0] = min(proj_best[j][0], tf / len(cams))
+            proj_best[j][1] = min(proj_best[j][1], tb / len(cams))
     loss_ms = [{} for _ in mods]
     for s in (200, 400):
         x, y = torch.rand(s, s, 3), torch.rand(s, s, 3)
@@ -89,7 +113,8 @@ def main() -> None:
     rows = []
     for j, r in enumerate(roots):
         rows.append({"root": str(r), "gaussians": int(p["means"].shape[0]), "size": list(inputs[0][-2:]),
-                     "threads": a.threads, "raster_fwd_ms": round(best[j][0] * 1e3, 2),
+                     "threads": a.threads, "project_fwd_ms": round(proj_best[j][0] * 1e3, 2),
+                     "project_bwd_ms": round(proj_best[j][1] * 1e3, 2), "raster_fwd_ms": round(best[j][0] * 1e3, 2),
                      "raster_bwd_ms": round(best[j][1] * 1e3, 2),
                      **{f"loss_ssim_{s}px_ms": round(v, 2) for s, v in loss_ms[j].items()}})
         print(json.dumps(rows[-1]))
@@ -97,8 +122,14 @@ def main() -> None:
         (ia, ga), (ib, gb) = first[0], first[j]
         k = min(len(ga), len(gb))  # the outputs both revisions return (the absgrad statistic was dropped)
         diff = [float((x - y).abs().max() / (x.abs().max() + 1e-12)) for x, y in zip(ga[:k], gb[:k], strict=True)]
-        print(json.dumps({"vs": str(roots[j]), "image_max_abs_diff": float((ia - ib).abs().max()),
-                          "grad_max_rel_diff": max(diff)}))
+        (pa, pga), (pb, pgb) = proj_first[0], proj_first[j]
+        rel = [float((x - y).abs().max() / (x.abs().max() + 1e-12)) for x, y in zip(pa + pga, pb + pgb, strict=True)]
+        vis = int(((pa[5][:, 0] > 0) != (pb[5][:, 0] > 0)).sum())
+        rows.append({"vs": str(roots[j]), "image_max_abs_diff": float((ia - ib).abs().max()),
+                     "grad_max_rel_diff": max(diff), "project_max_rel_diff": max(rel), "project_visible_differ": vis})
+        print(json.dumps(rows[-1]))
+    if a.out:
+        a.out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
 if __name__ == "__main__":
