@@ -72,12 +72,12 @@ inline int sh_basis8(int degree, v8f x, v8f y, v8f z, v8f* b) {
 // unit view directions from the camera centre to 8 means
 inline void view_dirs8(const Cam& cam, v8f px, v8f py, v8f pz, v8f& dx, v8f& dy, v8f& dz) {
   dx = px - cam.campos[0]; dy = py - cam.campos[1]; dz = pz - cam.campos[2];
-  const v8f dn = vmax(vsqrt(dx * dx + dy * dy + dz * dz), splat(1e-9f));
+  const v8f dn = vmax(splat(1e-9f), vsqrt(dx * dx + dy * dy + dz * dz));
   dx /= dn; dy /= dn; dz /= dn;
 }
 
 inline void quat_rot8(v8f q0, v8f q1, v8f q2, v8f q3, v8f* Rq, v8f* qn) {
-  const v8f nrm = vmax(vsqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), splat(1e-12f));
+  const v8f nrm = vmax(splat(1e-12f), vsqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3));
   const v8f w = q0 / nrm, x = q1 / nrm, y = q2 / nrm, z = q3 / nrm;
   qn[0] = w; qn[1] = x; qn[2] = y; qn[3] = z;
   Rq[0] = 1.f - 2.f * (y * y + z * z); Rq[1] = 2.f * (x * y - w * z); Rq[2] = 2.f * (x * z + w * y);
@@ -97,11 +97,11 @@ inline Ewa8 ewa8(const Cam& cam, v8f px, v8f py, v8f pz, const v8f* q, const v8f
   e.x = R[0] * px + R[1] * py + R[2] * pz + cam.t[0];
   e.y = R[3] * px + R[4] * py + R[5] * pz + cam.t[1];
   e.z = R[6] * px + R[7] * py + R[8] * pz + cam.t[2];
-  const v8f zc = vmax(e.z, splat(cam.near));  // the backward pass only sees visible gaussians: z > near
+  const v8f zc = vmax(splat(cam.near), e.z);  // the backward pass only sees visible gaussians: z > near
   e.iz = 1.f / zc;
   e.u = e.x * e.iz; e.v = e.y * e.iz;
-  e.uc = vmin(vmax(e.u, splat(-cam.lx0)), splat(cam.lx1));
-  e.vc = vmin(vmax(e.v, splat(-cam.ly0)), splat(cam.ly1));
+  e.uc = vmin(splat(cam.lx1), vmax(splat(-cam.lx0), e.u));
+  e.vc = vmin(splat(cam.ly1), vmax(splat(-cam.ly0), e.v));
   const v8f J00 = cam.fx * e.iz, J02 = -cam.fx * e.uc * e.iz, J11 = cam.fy * e.iz, J12 = -cam.fy * e.vc * e.iz;
   for (int j = 0; j < 3; ++j) {
     e.JW[j] = J00 * R[j] + J02 * R[6 + j];
@@ -164,10 +164,10 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     const v8f ls[3] = {gather8(LS, row, 3, 0), gather8(LS, row, 3, 1), gather8(LS, row, 3, 2)};
     const Ewa8 e = ewa8(cam, px, py, pz, q, ls);
     const v8f mx = cam.fx * e.u + cam.cx, my = cam.fy * e.v + cam.cy;
-    const v8f det = vmax(e.a * e.c - e.b * e.b, splat(1e-12f));
+    const v8f det = vmax(splat(1e-12f), e.a * e.c - e.b * e.b);
     const v8f A = e.c / det, B = -e.b / det, C = e.a / det;
     const v8f o = 1.f / (1.f + vexp(-gather8(OL, row, 1, 0)));
-    const v8f k2 = 2.f * vlog(vmax(255.f * o, splat(1.f)));
+    const v8f k2 = 2.f * vlog(vmax(splat(1.f), 255.f * o));
     const v8f ex = vsqrt(k2 * e.a), ey = vsqrt(k2 * e.c);
     const v8i ok = (e.z > cam.near) & (o >= 1.f / 255.f) & (mx + ex > 0.f) & (mx - ex < static_cast<float>(cam.W)) &
                    (my + ey > 0.f) & (my - ey < static_cast<float>(cam.H));
@@ -180,7 +180,7 @@ std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor qu
     for (int ch = 0; ch < 3; ++ch) {
       v8f acc = basis[0] * gather8(S0, row, 3, ch);
       for (int k = 1; k < nb; ++k) acc += basis[k] * gather8(SN, row, 3 * K, 3 * (k - 1) + ch);
-      rgb[ch] = vmax(acc + 0.5f, splat(0.f));
+      rgb[ch] = vmax(splat(0.f), acc + 0.5f);
     }
     for (int l = 0; l < nl; ++l) {
       const int64_t i = row[l];
@@ -260,7 +260,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     const v8i inx = (e.u > -cam.lx0) & (e.u < cam.lx1), iny = (e.v > -cam.ly0) & (e.v < cam.ly1);
     const v8f* M = e.M;
     const v8f det_raw = e.a * e.c - e.b * e.b;
-    const v8f det = vmax(det_raw, splat(1e-12f));
+    const v8f det = vmax(splat(1e-12f), det_raw);
     const v8f A = e.c / det, B = -e.b / det, C = e.a / det;  // inverse covariance
     // dL/dSigma = -Sinv G Sinv with G = [[gA, gB/2], [gB/2, gC]]
     const v8f GC0 = gather8(GC, row, 3, 0), GC1 = gather8(GC, row, 3, 1), GC2 = gather8(GC, row, 3, 2);
@@ -304,7 +304,7 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
                              qz * G[7] - 2.f * qy * G[8]);
       const v8f dzq = 2.f * (-2.f * qz * G[0] - w * G[1] + qx * G[2] + w * G[3] - 2.f * qz * G[4] +
                              qy * G[5] + qx * G[6] + qy * G[7]);
-      const v8f nrm = vmax(vsqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), splat(1e-12f));
+      const v8f nrm = vmax(splat(1e-12f), vsqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]));
       const v8f dot = w * dw + qx * dxq + qy * dyq + qz * dzq;
       gq[0] = (dw - w * dot) / nrm;
       gq[1] = (dxq - qx * dot) / nrm;

@@ -15,6 +15,7 @@ static inline v8f splat(float x) { return v8f{x, x, x, x, x, x, x, x}; }
 static inline v8i splati(int32_t x) { return v8i{x, x, x, x, x, x, x, x}; }
 static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
 static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
+// a NaN in b is returned, one in a is not: the projection puts its values second (std::max(x, c) keeps a NaN x)
 static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
 
@@ -34,7 +35,8 @@ static inline v8f vexp_le88(v8f x) {
   p = p * r * r + r + 1.0f;
   return p * (v8f)((fi + 127) << 23);
 }
-static inline v8f vexp(v8f x) { return vexp_le88(vmin(x, splat(88.0f))); }
+// any x, NaN kept (the projection relies on it: a NaN parameter must reach the loss, TRAINING_DIVERGED)
+static inline v8f vexp(v8f x) { return x == x ? vexp_le88(vmin(x, splat(88.0f))) : x; }
 
 // natural log for normal x > 0 (Cephes' logf: mantissa in [sqrt(1/2), sqrt(2)) and a degree-9 polynomial),
 // |rel err| ~ 1e-7
@@ -57,7 +59,7 @@ static inline v8f vlog(v8f x) {
   p = p * m + 3.3333331174e-1f;
   const v8f fe = __builtin_convertvector(e, v8f);
   v8f y = p * m * z - fe * 2.12194440e-4f - 0.5f * z;
-  return m + y + fe * 0.693359375f;
+  return x == x ? m + y + fe * 0.693359375f : x;  // NaN kept
 }
 
 static inline v8f vsqrt(v8f x) {
