@@ -35,6 +35,29 @@ def load(root: Path):
                                   extra_ldflags=["-fopenmp"])
 
 
+def interleave(mods, items, run, reps):
+    """Each module in turn on every item, reps times: per module the minimum over repetitions of the mean
+    forward and backward seconds an item, and its first item's (forward output, backward output).
+    run(mod, item, i) does the forward pass and returns (its output, a callable doing the backward)."""
+    best = [[float("inf")] * 2 for _ in mods]
+    first = {}
+    for rep in range(reps):
+        for j, mod in enumerate(mods):
+            tf = tb = 0.0
+            for i, item in enumerate(items):
+                t0 = time.perf_counter()
+                out, backward = run(mod, item, i)
+                t1 = time.perf_counter()
+                g = backward()
+                tf += t1 - t0
+                tb += time.perf_counter() - t1
+                if rep == 0 and i == 0:
+                    first[j] = (out, g)
+            best[j][0] = min(best[j][0], tf / len(items))
+            best[j][1] = min(best[j][1], tb / len(items))
+    return best, first
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True)
@@ -70,38 +93,17 @@ def main() -> None:
     bg = torch.ones(3)
     grads = [torch.randn(h, w, 3, generator=torch.Generator().manual_seed(i)) * 0.01
              for i, (*_, w, h) in enumerate(inputs)]
-    best = [[float("inf")] * 2 for _ in mods]
-    first = {}
-    for rep in range(a.reps):
-        for j, mod in enumerate(mods):
-            tf = tb = 0.0
-            for i, (m2, cn, col, op, dep, ext, w, h) in enumerate(inputs):
-                t0 = time.perf_counter()
-                img, ft, last, off, ids, _ = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
-                t1 = time.perf_counter()
-                g = mod.rasterize_backward(m2, cn, col, op, ext, bg, off, ids, ft, last, grads[i], w, h)
-                tf += t1 - t0
-                tb += time.perf_counter() - t1
-                if rep == 0 and i == 0:
-                    first[j] = (img, g)
-            best[j][0] = min(best[j][0], tf / len(inputs))
-            best[j][1] = min(best[j][1], tb / len(inputs))
-    proj_best = [[float("inf")] * 2 for _ in mods]
-    proj_first = {}
-    for rep in range(a.reps):
-        for j, mod in enumerate(mods):
-            tf = tb = 0.0
-            for i, args in enumerate(cams):
-                t0 = time.perf_counter()
-                out = mod.project_forward(*params, *args)
-                t1 = time.perf_counter()
-                g = mod.project_backward(*params, *args, out[2], out[3], out[5], *proj_grads)
-                tf += t1 - t0
-                tb += time.perf_counter() - t1
-                if rep == 0 and i == 0:
-                    proj_first[j] = (out, g)
-            proj_best[j][0] = min(proj_best[j][0], tf / len(cams))
-            proj_best[j][1] = min(proj_best[j][1], tb / len(cams))
+    def raster(mod, item, i):
+        m2, cn, col, op, dep, ext, w, h = item
+        img, ft, last, off, ids, _ = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
+        return img, lambda: mod.rasterize_backward(m2, cn, col, op, ext, bg, off, ids, ft, last, grads[i], w, h)
+
+    def project(mod, args, i):
+        out = mod.project_forward(*params, *args)
+        return out, lambda: mod.project_backward(*params, *args, out[2], out[3], out[5], *proj_grads)
+
+    best, first = interleave(mods, inputs, raster, a.reps)
+    proj_best, proj_first = interleave(mods, cams, project, a.reps)
     loss_ms = [{} for _ in mods]
     for s in (200, 400):
         x, y = torch.rand(s, s, 3), torch.rand(s, s, 3)

@@ -32,24 +32,6 @@ constexpr float ALPHA_MIN = 1.0f / 255.0f;
 constexpr float ALPHA_MAX = 0.99f;
 constexpr float T_MIN = 1e-4f;
 
-// exp for x <= 0, vectorisable (no calls, no branches): 2^n * p(r), |rel err| ~ 2e-7.
-static inline float fast_exp(float x) {
-  x = std::max(x, -87.0f);
-  const float fn = std::floor(x * 1.44269504088896341f + 0.5f);
-  const float r = x - fn * 0.693359375f + fn * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  int32_t bits = (static_cast<int32_t>(fn) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(float));
-  return p * scale;
-}
-
 // A float's bits as an unsigned key with the same order (negatives flipped whole, positives' sign bit set).
 static inline uint32_t float_key(float x) {
   uint32_t u;
