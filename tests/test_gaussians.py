@@ -138,6 +138,36 @@ def test_binning_lists_each_tile_front_to_back_ties_by_index(ext):
     assert offsets[-1] == len(ids) > 0
 
 
+def test_needles_across_many_tiles_render_as_the_reference_does(ext):
+    """Long thin tilted gaussians cross many tiles, in front of and behind each other: the pixels that stop early
+    and the rows and vectors the rasterizer skips for them change nothing (image and gradients as the torch
+    reference has them)."""
+    cam = _cam(96, 80)
+    p = _params(120, 9)
+    p["scales"][:, 0] = math.log(0.6)  # along: sigma ~8 px; across: 0.1-0.5 px
+    p["scales"][:, 1:] = torch.log(torch.rand(120, 2, generator=torch.Generator().manual_seed(2)) * 0.03 + 0.01)
+    p["scales"][:60] = math.log(0.3)  # and opaque blobs, where pixels stop while their tiles' others go on
+    p["opacities"][:60] = 6.0
+    opac = torch.sigmoid(p["opacities"])
+    m2, cn, d, ex = B.project(p["means"], p["quats"], torch.exp(p["scales"]), opac, cam)
+    final_t = ext.rasterize_forward(m2, cn, torch.rand(120, 3), opac, d, ex, torch.zeros(3), cam.width, cam.height)[1]
+    assert float((final_t < 1e-3).float().mean()) > 0.03 and float((final_t > 0.5).float().mean()) > 0.3
+    gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(3))
+    res = {}
+    for backend in ("cpu", "torch"):
+        ps = {k: v.clone().requires_grad_(True) for k, v in p.items()}
+        bg = torch.tensor([0.3, 0.6, 0.9], requires_grad=True)
+        img, info = B.render(ps, cam, backend, bg, 3)
+        (img * gimg).sum().backward()
+        res[backend] = (img.detach(), {k: v.grad for k, v in ps.items()}, info)
+    (a, ga, info), (b, gb, _) = res["cpu"], res["torch"]
+    assert int(info["visible"].sum()) > 60
+    assert float((a - 0.5).abs().mean()) > 0.01  # the view is not empty
+    assert torch.allclose(a, b, atol=1e-5)
+    for k in ga:
+        assert _rel(ga[k], gb[k]) < RTOL, k
+
+
 def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
     """A camera with its principal point moved and a smaller image renders that window of the whole view:
     the tile grid differs, what each pixel sums does not, except where the Jacobian's clamp (the image plus

@@ -1,4 +1,5 @@
-"""Compiling the engines' C++ kernels (torch.utils.cpp_extension) without hanging on a dead build.
+"""Compiling the engines' C++ kernels (torch.utils.cpp_extension) without hanging on a dead build, and the
+process's heap while they train.
 
 torch serialises builds of one folder with a lock file that only the process holding it deletes, and the
 others wait for it forever: a build killed part-way (a job cancelled or timed out while the kernels compile)
@@ -8,12 +9,15 @@ holder dies, so whoever holds it knows that any torch lock file left in the fold
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import fcntl
 import functools
 import hashlib
 import os
 import subprocess
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -80,3 +84,30 @@ def build_extension(name: str, sources: list[Path], build_dir: Path, **kwargs: A
                                       build_directory=str(build_dir), **kwargs)
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+# glibc's mallopt parameters
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+@contextlib.contextmanager
+def heap_reuse() -> Iterator[bool]:
+    """Large blocks come from the heap and are kept for reuse while the block runs (yields whether it could
+    arrange that: glibc only). glibc maps every allocation over its mmap threshold (32 MB at most) afresh and
+    unmaps it when freed, so a training step's large gradient tensors were new pages every step: page faults,
+    each page zeroed by the kernel (the projection's backward at 397k gaussians, SH 3: 50 ms a call, 9.5 with
+    this). Afterwards glibc's default limits come back (its sliding mmap threshold does not: mallopt ends it)
+    and the free heap is returned to the system."""
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt, malloc_trim = libc.mallopt, libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl, macOS)
+        yield False
+        return
+    ok = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
+    try:
+        yield ok
+    finally:
+        mallopt(_M_MMAP_MAX, 65536)  # glibc's defaults
+        mallopt(_M_TRIM_THRESHOLD, 128 * 1024)
+        malloc_trim(0)

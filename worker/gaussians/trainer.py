@@ -9,7 +9,7 @@ import random
 import resource
 import time
 from collections import defaultdict
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ from worker.gaussians import export as gexport
 from worker.gaussians.backends import BLUR, CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.poses import PoseRefiner
+from worker.native import heap_reuse
 from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
@@ -663,7 +664,9 @@ class Trainer:
             torch.set_num_threads(max(1, threads))
         self.threads = threads
         try:
-            return self._run()
+            # CPU: a step's gradient tensors (~95 MB at 400k gaussians with SH 3) reuse the last step's memory
+            with heap_reuse() if self.backend == "cpu" else nullcontext():
+                return self._run()
         except Canceled:
             # keep what was learned: the job can be resumed or viewed from this checkpoint
             if hasattr(self, "params"):

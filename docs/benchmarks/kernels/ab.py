@@ -112,12 +112,27 @@ def main() -> None:
                 t0 = time.perf_counter()
                 mod.l1_ssim_loss(x, y, 0.2)
                 loss_ms[j][s] = min(loss_ms[j].get(s, 1e9), (time.perf_counter() - t0) * 1e3)
+    # gaussian-tile pairs a view, and the forward's split into binning and rasterizing (min over repetitions)
+    split = []
+    for mod in mods:
+        pairs, bin_s, ras_s = 0, [], []
+        for item in inputs:
+            m2, cn, col, op, dep, ext, w, h = item
+            ts = []
+            for _ in range(a.reps):
+                out = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
+                ts.append(out[5].tolist())
+            pairs += int(out[4].numel())
+            bin_s.append(min(t[0] for t in ts))
+            ras_s.append(min(t[1] for t in ts))
+        split.append({"pairs": pairs // len(inputs), "bin_ms": round(1e3 * sum(bin_s) / len(inputs), 2),
+                      "raster_only_fwd_ms": round(1e3 * sum(ras_s) / len(inputs), 2)})
     rows = []
     for j, r in enumerate(roots):
         rows.append({"root": str(r), "gaussians": int(p["means"].shape[0]), "size": list(inputs[0][-2:]),
                      "threads": a.threads, "project_fwd_ms": round(proj_best[j][0] * 1e3, 2),
                      "project_bwd_ms": round(proj_best[j][1] * 1e3, 2), "raster_fwd_ms": round(best[j][0] * 1e3, 2),
-                     "raster_bwd_ms": round(best[j][1] * 1e3, 2),
+                     "raster_bwd_ms": round(best[j][1] * 1e3, 2), **split[j],
                      **{f"loss_ssim_{s}px_ms": round(v, 2) for s, v in loss_ms[j].items()}})
         print(json.dumps(rows[-1]))
     for j in range(1, len(mods)):

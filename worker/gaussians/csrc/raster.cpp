@@ -250,16 +250,19 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
     const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
     const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
-    int n_active = 0;
+    // bit v: vector v has a pixel still taking colour. A vector whose pixels all stopped (or lie outside the
+    // image) is skipped, not evaluated with an all-false mask: the lists run on past it for the tile's other
+    // pixels (an object's edge against the background).
+    uint32_t live = 0;
     for (int v = 0; v < NV; ++v) {
       T[v] = splat(1.f); CR[v] = CG[v] = CB[v] = splat(0.f); LK[v] = splat(-1.f);
       const int y = y0 + v / 2;
       const v8f xs = pxh[v & 1] - 0.5f;
       ACT[v] = (xs < static_cast<float>(W)) & splati(y < H ? -1 : 0);
-      n_active -= hsumi(ACT[v]);
+      if (any(ACT[v])) live |= 1u << v;
     }
     const int s = off[tile], e = off[tile + 1];
-    for (int k = s; k < e && n_active > 0; ++k) {
+    for (int k = s; k < e && live; ++k) {
       if (k + PF < e) __builtin_prefetch(&rec[ids[k + PF]]);
       const Rec& q = rec[ids[k]];
       const float mx = q.mx, my = q.my;
@@ -267,13 +270,15 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
       const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
       const v8f kf = splat(static_cast<float>(k - s));
-      v8i dead = splati(0);
       for (int row = r0; row <= r1; ++row) {
+        const uint32_t rlive = (live >> (2 * row)) & 3u;
+        if (!rlive) continue;
         const float dy = static_cast<float>(y0 + row) + 0.5f - my;
         int rh0, rh1;
         if (!row_span(mx, dy, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
         const float cdy = -0.5f * c * dy * dy;
         for (int h = rh0; h <= rh1; ++h) {
+          if (!((rlive >> h) & 1u)) continue;
           const int v = 2 * row + h;
           const v8f dx = pxh[h] - mx;
           const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
@@ -287,10 +292,9 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
           T[v] = contrib ? next_t : T[v];
           LK[v] = contrib ? kf : LK[v];
           ACT[v] = ACT[v] & ~term;
-          dead -= term;
+          if (any(term) && !any(ACT[v])) live &= ~(1u << v);
         }
       }
-      n_active -= hsumi(dead);
     }
     for (int v = 0; v < NV; ++v) {
       const int y = y0 + v / 2;
@@ -330,7 +334,13 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   const int ntiles = tiles_x * tiles_y;
   constexpr int NG = 9;  // mx, my, a, b, c, o, r, g, b
   const int nthreads = std::max(1, threads());
-  std::vector<float> buf(static_cast<size_t>(nthreads) * n * NG, 0.f);
+  // Per-thread gradient rows, kept between calls and all zero between them (the reduction below zeroes what it
+  // reads), instead of 10-29 MB allocated and zeroed every call at 140k-400k gaussians on 2 threads.
+  // (thread_local: the caller's; inside the parallel regions the name would be each OpenMP thread's own)
+  static thread_local std::vector<float> caller_buf;
+  const size_t need = static_cast<size_t>(nthreads) * n * NG;
+  if (caller_buf.size() < need) caller_buf.resize(need, 0.f);
+  float* const buf = caller_buf.data();
   std::vector<double> gbg(static_cast<size_t>(nthreads) * 3, 0.0);
 
   const std::vector<Rec> rec = pack_records(means2d.data_ptr<float>(), extents.data_ptr<float>(),
@@ -346,7 +356,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
 #pragma omp parallel num_threads(nthreads)
   {
     const int t = omp_get_thread_num();
-    float* G = buf.data() + static_cast<size_t>(t) * n * NG;
+    float* G = buf + static_cast<size_t>(t) * n * NG;
     double* gb = gbg.data() + 3 * t;
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < ntiles; ++tile) {
@@ -354,8 +364,12 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
       v8f T[NV], SR[NV], SG[NV], SB[NV], DR[NV], DG[NV], DB[NV], LK[NV], BGD[NV];
       int kmax = s - 1;
+      // the last contributor of each vector and row (relative to s; -1: none): a gaussian behind it is
+      // invisible to all of that vector's pixels, so the vector is skipped instead of evaluated all-invalid
+      int vlast[NV], rlast[TILE];
       for (int v = 0; v < NV; ++v) {
         SR[v] = SG[v] = SB[v] = splat(0.f);
+        vlast[v] = -1;
         const int y = y0 + v / 2;
         for (int l = 0; l < 8; ++l) {
           const int x = x0 + 8 * (v & 1) + l;
@@ -370,9 +384,11 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           LK[v][l] = static_cast<float>(lst[pix] - s);
           BGD[v][l] = tf * (bg[0] * d0 + bg[1] * d1 + bg[2] * d2);
           kmax = std::max(kmax, lst[pix]);
+          vlast[v] = std::max(vlast[v], lst[pix] - s);
           gb[0] += tf * d0; gb[1] += tf * d1; gb[2] += tf * d2;
         }
       }
+      for (int row = 0; row < TILE; ++row) rlast[row] = std::max(vlast[2 * row], vlast[2 * row + 1]);
       const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
       const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
       for (int k = kmax; k >= s; --k) {
@@ -386,11 +402,14 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         int r0, r1, h0, h1;
         if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
         const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
-        const v8f kf = splat(static_cast<float>(k - s));
+        const int kk = k - s;
+        const v8f kf = splat(static_cast<float>(kk));
         v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
             s_g = s_mx, s_bb = s_mx;
         const v8f zero = splat(0.f);
+        bool hit = false;  // some vector evaluated: else the sums are zero and its gradient row is not touched
         for (int row = r0; row <= r1; ++row) {
+          if (kk > rlast[row]) continue;
           const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
           int rh0, rh1;
           if (!row_span(mx, dyf, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
@@ -398,6 +417,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           const float cdy = -0.5f * c * dyf * dyf;
           for (int hh = rh0; hh <= rh1; ++hh) {
             const int v = 2 * row + hh;
+            if (kk > vlast[v]) continue;
+            hit = true;
             const v8f dx = pxh[hh] - mx;
             const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
             const v8f ex = vexp_le88(vmin(power, zero));
@@ -425,6 +446,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
             s_c += -0.5f * dpow * dy * dy;
           }
         }
+        if (!hit) continue;
         float* out = G + static_cast<size_t>(g) * NG;
         v8f acc;
         std::memcpy(&acc, out, sizeof(acc));
@@ -446,8 +468,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   for (int64_t i = 0; i < n; ++i) {
     float acc[NG] = {0};
     for (int t = 0; t < nthreads; ++t) {
-      const float* q = buf.data() + (static_cast<size_t>(t) * n + i) * NG;
+      float* q = buf + (static_cast<size_t>(t) * n + i) * NG;
       for (int j = 0; j < NG; ++j) acc[j] += q[j];
+      std::fill(q, q + NG, 0.f);
     }
     gm[2 * i] = acc[0]; gm[2 * i + 1] = acc[1];
     gc[3 * i] = acc[2]; gc[3 * i + 1] = acc[3]; gc[3 * i + 2] = acc[4];

@@ -15,6 +15,12 @@ static inline v8f splat(float x) { return v8f{x, x, x, x, x, x, x, x}; }
 static inline v8i splati(int32_t x) { return v8i{x, x, x, x, x, x, x, x}; }
 static inline float hsum(v8f v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
 static inline int32_t hsumi(v8i v) { return v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]; }
+// a mask (lanes 0 or -1) with a set lane
+#if defined(__AVX__)
+static inline bool any(v8i m) { return !_mm256_testz_si256((__m256i)m, (__m256i)m); }
+#else
+static inline bool any(v8i m) { return hsumi(m) != 0; }
+#endif
 // a NaN in b is returned, one in a is not: the projection puts its values second (std::max(x, c) keeps a NaN x)
 static inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
 static inline v8f vmax(v8f a, v8f b) { return a > b ? a : b; }
