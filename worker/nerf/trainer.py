@@ -8,7 +8,6 @@ import math
 import os
 import resource
 import time
-from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,6 @@ import torch
 from worker.context import StageContext, free_cores, pick_device, write_json
 from worker.errors import Canceled, PipelineError, Warning_
 from worker.evaluate import evaluate_views, psnr
-from worker.native import heap_reuse
 from worker.nerf import kernels
 from worker.nerf.field import NerfField
 from worker.nerf.render import OccupancyGrid, camera_rays, render_image, render_rays_infer, render_rays_train
@@ -201,14 +199,6 @@ def _resume_key(cfg: dict) -> dict:
 
 
 def train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]:
-    # CPU: the hash grid's gradient (47 MB at 2^19 rows a level) reuses the last step's memory, not fresh pages
-    # (its backward: 51-60 ms a call, 25-29 with it; docs/benchmarks/kernels/heap.py)
-    cpu = pick_device(ctx.device if ctx.device else "auto") == "cpu"
-    with heap_reuse() if cpu else nullcontext():
-        return _train(scene, out_dir, cfg, ctx)
-
-
-def _train(scene: Scene, out_dir: Path, cfg, ctx: StageContext) -> dict[str, Any]:
     out_dir = Path(out_dir)
     device = pick_device(ctx.device if ctx.device else "auto")
     threads = max(1, min(ctx.threads or free_cores(), free_cores()))
