@@ -95,9 +95,9 @@ def heap_reuse() -> Iterator[bool]:
     """Large blocks come from the heap and are kept for reuse while the block runs (yields whether it could
     arrange that: glibc only). glibc maps every allocation over its mmap threshold (32 MB at most) afresh and
     unmaps it when freed, so a training step's large gradient tensors were new pages every step: page faults,
-    each page zeroed by the kernel (the projection's backward at 397k gaussians, SH 3: 48-80 ms a call, 9-21 with
-    this; docs/benchmarks/kernels/heap.py). Afterwards glibc's default limits come back (its sliding mmap threshold does not: mallopt ends it)
-    and the free heap is returned to the system."""
+    each page zeroed by the kernel (the projection's backward at 397k gaussians, SH 3: 48-80 ms a call, 9-21
+    with this; docs/benchmarks/kernels/heap.py). Afterwards glibc's default limits come back (its sliding mmap
+    threshold does not: mallopt ends it) and the free heap is returned to the system."""
     try:
         libc = ctypes.CDLL(None)
         mallopt, malloc_trim = libc.mallopt, libc.malloc_trim

@@ -39,12 +39,15 @@ def inputs(n: int):
     return params, cam
 
 
-def median_ms(ext, args, reps: int) -> float:
+def median_ms(call, reps: int, setup=None) -> float:
+    """call(setup()) -> what it allocated, freed at once, as a step frees its gradients after the optimizer
+    (setup is not timed)."""
     ts = []
     for _ in range(reps):
+        arg = setup() if setup else None
         t0 = time.perf_counter()
-        out = ext.project_backward(*args)
-        del out  # freed, as a step frees its gradients after the optimizer
+        out = call(arg)
+        del out  # the free is timed too: unmapping is part of what the default heap costs
         ts.append(time.perf_counter() - t0)
     return 1e3 * sorted(ts)[len(ts) // 2]
 
@@ -68,10 +71,14 @@ def main() -> None:
         grads = [torch.randn_like(t) for t in (m2, cn, col, op)]
 
         args = (*params, *cam, col, op, extents, *grads)
+
+        def backward(_, args=args):
+            return ext.project_backward(*args)
+
         for r in range(a.rounds):
-            default = median_ms(ext, args, a.reps)
+            default = median_ms(backward, a.reps)
             with heap_reuse() as ok:
-                reuse = median_ms(ext, args, a.reps)
+                reuse = median_ms(backward, a.reps)
             rows.append({"gaussians": n, "round": r, "default_ms": round(default, 2), "heap_reuse_ms": round(reuse, 2),
                          "heap_reuse_active": ok, "threads": a.threads})
             print(json.dumps(rows[-1]))
@@ -83,21 +90,19 @@ def main() -> None:
         field = NerfField(16, a.nerf_log2, 16, 1402)
         x = torch.rand(65536, 3, generator=torch.Generator().manual_seed(1))
 
-        def nerf_ms() -> float:
-            ts = []
-            for _ in range(a.reps):
-                field.table.grad = None
-                enc = field.encode(x)
-                t0 = time.perf_counter()
-                enc.sum().backward()
-                field.table.grad = None  # as the optimizer's zero_grad(set_to_none) frees it
-                ts.append(time.perf_counter() - t0)
-            return 1e3 * sorted(ts)[len(ts) // 2]
+        def encode():
+            field.table.grad = None
+            return field.encode(x)
+
+        def nerf_backward(enc):
+            enc.sum().backward()
+            grad, field.table.grad = field.table.grad, None  # as zero_grad(set_to_none) frees it
+            return grad
 
         for r in range(a.rounds):
-            default = nerf_ms()
+            default = median_ms(nerf_backward, a.reps, encode)
             with heap_reuse() as ok:
-                reuse = nerf_ms()
+                reuse = median_ms(nerf_backward, a.reps, encode)
             rows.append({"nerf_table_rows": int(field.table.shape[0]), "points": 65536, "round": r,
                          "default_ms": round(default, 2), "heap_reuse_ms": round(reuse, 2), "heap_reuse_active": ok,
                          "threads": a.threads})
