@@ -178,18 +178,25 @@ static inline bool tile_span(float mx, float my, float ex, float ey, int x0, int
   return r0 <= r1 && h0 <= h1 && hi_x >= 0.f && lo_x <= 15.f;
 }
 
-// Halves [h0, h1] of one tile row that the ellipse {alpha >= 1/255} crosses (exact per-row bound with a
-// 0.5 px margin); false when the row misses it. k2 = 2 ln(255 o), conic (a, b, c), dy = row centre - my.
-static inline bool row_span(float mx, float dy, float a, float b, float c, float k2, int x0, int hb0, int hb1,
-                            int& h0, int& h1) {
-  const float disc = b * b * dy * dy - a * (c * dy * dy - k2);
-  if (disc < 0.f) return false;
-  const float sq = std::sqrt(disc);
-  const float xl = mx + (-b * dy - sq) / a - 0.5f - static_cast<float>(x0);
-  const float xr = mx + (-b * dy + sq) / a + 0.5f - static_cast<float>(x0);
-  h0 = std::max(hb0, xl > 7.5f ? 1 : 0);
-  h1 = std::min(hb1, xr < 8.5f ? 0 : 1);
-  return h0 <= h1 && xr >= 0.5f && xl <= 15.5f;
+// Lanes of a mask (0 or -1 each) as bits.
+static inline uint32_t mask_bits(v8i m) {
+#if defined(__AVX__)
+  return static_cast<uint32_t>(_mm256_movemask_ps((__m256)m));
+#else
+  uint32_t bits = 0;
+  for (int l = 0; l < 8; ++l) bits |= (m[l] ? 1u : 0u) << l;
+  return bits;
+#endif
+}
+
+// bit i of the low 16 to bit 2 i
+static inline uint32_t spread16(uint32_t x) {
+  x &= 0xffffu;
+  x = (x | (x << 8)) & 0x00ff00ffu;
+  x = (x | (x << 4)) & 0x0f0f0f0fu;
+  x = (x | (x << 2)) & 0x33333333u;
+  x = (x | (x << 1)) & 0x55555555u;
+  return x;
 }
 
 // One cache line per gaussian: what a gaussian-tile pair reads, gathered once per pass so that a pair costs one
@@ -200,6 +207,32 @@ struct alignas(64) Rec {
   float mx, my, ex, ey, a, b, c, o, r, g, bb, k2, pad[4];
 };
 constexpr int PF = 8;
+
+// The tile's vectors (bit 2 row + half) that one gaussian's ellipse {alpha >= 1/255} may touch: tile_span's rows
+// and halves, and per row the halves that the ellipse's exact span on that row crosses (0.5 px margin; k2 =
+// 2 ln(255 o), conic (a, b, c)), for all 16 rows at once in vector lanes. A pair then visits the set bits of one
+// word instead of branching on its geometry per row and half.
+static inline uint32_t span_mask(const Rec& q, int x0, int y0) {
+  int r0, r1, h0, h1;
+  if (!tile_span(q.mx, q.my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) return 0;
+  const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
+  const float ia = 1.f / q.a, fx = q.mx - static_cast<float>(x0);
+  uint32_t in0 = 0, in1 = 0;
+  for (int j = 0; j < 2; ++j) {
+    const v8f dy = lane + (static_cast<float>(y0 + 8 * j) - q.my);
+    const v8f disc = q.b * q.b * dy * dy - q.a * (q.c * dy * dy - q.k2);
+    const v8f sq = vsqrt(vmax(disc, splat(0.f)));
+    const v8f xl = fx + (-q.b * dy - sq) * ia - 0.5f;
+    const v8f xr = fx + (-q.b * dy + sq) * ia + 0.5f;
+    const v8i ok = disc >= 0.f;
+    in0 |= mask_bits(ok & (xl <= 7.5f) & (xr >= 0.5f)) << (8 * j);
+    in1 |= mask_bits(ok & (xr >= 8.5f) & (xl <= 15.5f)) << (8 * j);
+  }
+  const uint32_t rows = ((2u << r1) - 1u) & ~((1u << r0) - 1u);
+  in0 = h0 == 0 ? in0 & rows : 0u;
+  in1 = h1 == 1 ? in1 & rows : 0u;
+  return spread16(in0) | spread16(in1) << 1;
+}
 
 static std::vector<Rec> pack_records(const float* m, const float* ext, const float* cn, const float* op,
                                      const float* col, int64_t n) {
@@ -265,36 +298,30 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
     for (int k = s; k < e && live; ++k) {
       if (k + PF < e) __builtin_prefetch(&rec[ids[k + PF]]);
       const Rec& q = rec[ids[k]];
+      uint32_t todo = span_mask(q, x0, y0) & live;
+      if (!todo) continue;
       const float mx = q.mx, my = q.my;
-      int r0, r1, h0, h1;
-      if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
-      const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
+      const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb;
       const v8f kf = splat(static_cast<float>(k - s));
-      for (int row = r0; row <= r1; ++row) {
-        const uint32_t rlive = (live >> (2 * row)) & 3u;
-        if (!rlive) continue;
-        const float dy = static_cast<float>(y0 + row) + 0.5f - my;
-        int rh0, rh1;
-        if (!row_span(mx, dy, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
+      do {
+        const int v = __builtin_ctz(todo);
+        todo &= todo - 1;
+        const float dy = static_cast<float>(y0 + (v >> 1)) + 0.5f - my;
         const float cdy = -0.5f * c * dy * dy;
-        for (int h = rh0; h <= rh1; ++h) {
-          if (!((rlive >> h) & 1u)) continue;
-          const int v = 2 * row + h;
-          const v8f dx = pxh[h] - mx;
-          const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
-          const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp_le88(vmin(power, splat(0.f))));
-          const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
-          const v8f next_t = T[v] * (1.f - alpha);
-          const v8i term = valid & (next_t <= T_MIN);
-          const v8i contrib = valid & ~term;
-          const v8f w = contrib ? alpha * T[v] : splat(0.f);
-          CR[v] += w * r; CG[v] += w * gg; CB[v] += w * bb;
-          T[v] = contrib ? next_t : T[v];
-          LK[v] = contrib ? kf : LK[v];
-          ACT[v] = ACT[v] & ~term;
-          if (any(term) && !any(ACT[v])) live &= ~(1u << v);
-        }
-      }
+        const v8f dx = pxh[v & 1] - mx;
+        const v8f power = -0.5f * a * dx * dx - b * dy * dx + cdy;
+        const v8f alpha = vmin(splat(ALPHA_MAX), o * vexp_le88(vmin(power, splat(0.f))));
+        const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & ACT[v];
+        const v8f next_t = T[v] * (1.f - alpha);
+        const v8i term = valid & (next_t <= T_MIN);
+        const v8i contrib = valid & ~term;
+        const v8f w = contrib ? alpha * T[v] : splat(0.f);
+        CR[v] += w * r; CG[v] += w * gg; CB[v] += w * bb;
+        T[v] = contrib ? next_t : T[v];
+        LK[v] = contrib ? kf : LK[v];
+        ACT[v] = ACT[v] & ~term;
+        if (any(term) && !any(ACT[v])) live &= ~(1u << v);
+      } while (todo);
     }
     for (int v = 0; v < NV; ++v) {
       const int y = y0 + v / 2;
@@ -364,9 +391,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
       const int x0 = (tile % tiles_x) * TILE, y0 = (tile / tiles_x) * TILE;
       v8f T[NV], SR[NV], SG[NV], SB[NV], DR[NV], DG[NV], DB[NV], LK[NV], BGD[NV];
       int kmax = s - 1;
-      // the last contributor of each vector and row (relative to s; -1: none): a gaussian behind it is
+      // the last contributor of each vector (relative to s; -1: none): a gaussian behind it is
       // invisible to all of that vector's pixels, so the vector is skipped instead of evaluated all-invalid
-      int vlast[NV], rlast[TILE];
+      int vlast[NV];
       for (int v = 0; v < NV; ++v) {
         SR[v] = SG[v] = SB[v] = splat(0.f);
         vlast[v] = -1;
@@ -388,7 +415,9 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
           gb[0] += tf * d0; gb[1] += tf * d1; gb[2] += tf * d2;
         }
       }
-      for (int row = 0; row < TILE; ++row) rlast[row] = std::max(vlast[2 * row], vlast[2 * row + 1]);
+      v8i VL[4];  // vlast as vectors: the vectors a gaussian can still reach are one compare away
+      for (int j = 0; j < 4; ++j)
+        for (int l = 0; l < 8; ++l) VL[j][l] = vlast[8 * j + l];
       const v8f lane = v8f{0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f};
       const v8f pxh[2] = {lane + static_cast<float>(x0), lane + static_cast<float>(x0 + 8)};
       for (int k = kmax; k >= s; --k) {
@@ -398,55 +427,53 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         }
         const int g = idp[k];
         const Rec& q = rec[g];
-        const float mx = q.mx, my = q.my;
-        int r0, r1, h0, h1;
-        if (!tile_span(mx, my, q.ex, q.ey, x0, y0, r0, r1, h0, h1)) continue;
-        const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb, k2 = q.k2;
         const int kk = k - s;
+        // vectors whose last contributor is at or behind k, and that the gaussian's ellipse may touch: else the
+        // sums are zero and its gradient row is not touched
+        const v8i kv = splati(kk);
+        uint32_t todo = mask_bits(kv <= VL[0]) | mask_bits(kv <= VL[1]) << 8 | mask_bits(kv <= VL[2]) << 16 |
+                        mask_bits(kv <= VL[3]) << 24;
+        if (!todo) continue;
+        todo &= span_mask(q, x0, y0);
+        if (!todo) continue;
+        const float mx = q.mx, my = q.my;
+        const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb;
         const v8f kf = splat(static_cast<float>(kk));
         v8f s_mx = splat(0.f), s_my = s_mx, s_a = s_mx, s_b = s_mx, s_c = s_mx, s_o = s_mx, s_r = s_mx,
             s_g = s_mx, s_bb = s_mx;
         const v8f zero = splat(0.f);
-        bool hit = false;  // some vector evaluated: else the sums are zero and its gradient row is not touched
-        for (int row = r0; row <= r1; ++row) {
-          if (kk > rlast[row]) continue;
-          const float dyf = static_cast<float>(y0 + row) + 0.5f - my;
-          int rh0, rh1;
-          if (!row_span(mx, dyf, a, b, c, k2, x0, h0, h1, rh0, rh1)) continue;
+        do {
+          const int v = __builtin_ctz(todo);
+          todo &= todo - 1;
+          const float dyf = static_cast<float>(y0 + (v >> 1)) + 0.5f - my;
           const v8f dy = splat(dyf);
           const float cdy = -0.5f * c * dyf * dyf;
-          for (int hh = rh0; hh <= rh1; ++hh) {
-            const int v = 2 * row + hh;
-            if (kk > vlast[v]) continue;
-            hit = true;
-            const v8f dx = pxh[hh] - mx;
-            const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
-            const v8f ex = vexp_le88(vmin(power, zero));
-            const v8f raw = o * ex;
-            const v8f alpha = vmin(splat(ALPHA_MAX), raw);
-            const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
-            const v8f one_m = 1.f - alpha;
-            const v8f tb = valid ? T[v] / one_m : T[v];
-            const v8f w = valid ? alpha * tb : zero;
-            s_r += w * DR[v]; s_g += w * DG[v]; s_bb += w * DB[v];
-            const v8f dla = tb * ((r - SR[v]) * DR[v] + (gg - SG[v]) * DG[v] + (bb - SB[v]) * DB[v]) -
-                            BGD[v] / one_m;
-            const v8f dl_dalpha = valid ? dla : zero;
-            SR[v] = valid ? alpha * r + one_m * SR[v] : SR[v];
-            SG[v] = valid ? alpha * gg + one_m * SG[v] : SG[v];
-            SB[v] = valid ? alpha * bb + one_m * SB[v] : SB[v];
-            T[v] = tb;
-            const v8i live = valid & (raw <= ALPHA_MAX);
-            const v8f dpow = live ? alpha * dl_dalpha : zero;
-            s_o += live ? ex * dl_dalpha : zero;
-            const v8f gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
-            s_mx += gmx; s_my += gmy;
-            s_a += -0.5f * dpow * dx * dx;
-            s_b += -dpow * dx * dy;
-            s_c += -0.5f * dpow * dy * dy;
-          }
-        }
-        if (!hit) continue;
+          const v8f dx = pxh[v & 1] - mx;
+          const v8f power = -0.5f * a * dx * dx - b * dyf * dx + cdy;
+          const v8f ex = vexp_le88(vmin(power, zero));
+          const v8f raw = o * ex;
+          const v8f alpha = vmin(splat(ALPHA_MAX), raw);
+          const v8i valid = (power <= 0.f) & (alpha >= ALPHA_MIN) & (kf <= LK[v]);
+          const v8f one_m = 1.f - alpha;
+          const v8f tb = valid ? T[v] / one_m : T[v];
+          const v8f w = valid ? alpha * tb : zero;
+          s_r += w * DR[v]; s_g += w * DG[v]; s_bb += w * DB[v];
+          const v8f dla = tb * ((r - SR[v]) * DR[v] + (gg - SG[v]) * DG[v] + (bb - SB[v]) * DB[v]) -
+                          BGD[v] / one_m;
+          const v8f dl_dalpha = valid ? dla : zero;
+          SR[v] = valid ? alpha * r + one_m * SR[v] : SR[v];
+          SG[v] = valid ? alpha * gg + one_m * SG[v] : SG[v];
+          SB[v] = valid ? alpha * bb + one_m * SB[v] : SB[v];
+          T[v] = tb;
+          const v8i live = valid & (raw <= ALPHA_MAX);
+          const v8f dpow = live ? alpha * dl_dalpha : zero;
+          s_o += live ? ex * dl_dalpha : zero;
+          const v8f gmx = dpow * (a * dx + b * dy), gmy = dpow * (b * dx + c * dy);
+          s_mx += gmx; s_my += gmy;
+          s_a += -0.5f * dpow * dx * dx;
+          s_b += -dpow * dx * dy;
+          s_c += -0.5f * dpow * dy * dy;
+        } while (todo);
         float* out = G + static_cast<size_t>(g) * NG;
         v8f acc;
         std::memcpy(&acc, out, sizeof(acc));
