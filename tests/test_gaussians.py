@@ -674,7 +674,7 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
 
     scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
     cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
-    assert cfg.extend_db == 0.1 and cfg.extend_to == 1.4
+    assert cfg.extend_db == 0.17 and cfg.extend_to == 1.4
     assert make_config("balanced").extend_db == 0 and make_config("quality").extend_db == 0
 
     def trainer():
@@ -700,10 +700,11 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     tr.curve = [point(t_full - 1, 20.0, 0.5), point(t1, 25.0, 1.0)]
     tr._gate_time(t1 / planned)
     assert tr.extension is None and tr.max_seconds == planned
-    # a flat first full-resolution window (fox's): the planned time stands, and that was the decision
-    tr.curve += [point(t2, 25.05, 1.0)]
+    # a first full-resolution window under the bar (fox's +0.12 dB): the planned time stands, and that was the
+    # decision
+    tr.curve += [point(t2, 25.12, 1.0)]
     tr._gate_time(t2 / planned)
-    assert tr.extension == {"extended": False, "gain_db": pytest.approx(0.05), "bar_db": 0.1, "t": t2,
+    assert tr.extension == {"extended": False, "gain_db": pytest.approx(0.12), "bar_db": 0.17, "t": t2,
                             "frac": pytest.approx(t2 / planned), "planned": pytest.approx(planned)}
     tr.curve += [point(t2 + 1, 26.0, 1.0)]
     tr._gate_time((t2 + 1) / planned)
