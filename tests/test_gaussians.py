@@ -5,6 +5,7 @@ Behaviour only, never timings. The native extension is compiled once and cached 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -154,18 +155,23 @@ def test_needles_across_many_tiles_render_as_the_reference_does(ext):
     assert float((final_t < 1e-3).float().mean()) > 0.03 and float((final_t > 0.5).float().mean()) > 0.3
     gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(3))
     res = {}
-    for backend in ("cpu", "torch"):
-        ps = {k: v.clone().requires_grad_(True) for k, v in p.items()}
-        bg = torch.tensor([0.3, 0.6, 0.9], requires_grad=True)
-        img, info = B.render(ps, cam, backend, bg, 3)
-        (img * gimg).sum().backward()
-        res[backend] = (img.detach(), {k: v.grad for k, v in ps.items()}, info)
-    (a, ga, info), (b, gb, _) = res["cpu"], res["torch"]
+    for backend, dt in (("cpu", torch.float32), ("torch", torch.float32), ("torch", torch.float64)):
+        ps = {k: v.to(dt, copy=True).requires_grad_(True) for k, v in p.items()}
+        bg = torch.tensor([0.3, 0.6, 0.9], requires_grad=True, dtype=dt)
+        img, info = B.render(ps, dataclasses.replace(cam, viewmat=cam.viewmat.to(dt)), backend, bg, 3)
+        (img * gimg.to(dt)).sum().backward()
+        res[backend, dt] = (img.detach(), {k: v.grad.double() for k, v in ps.items()}, info)
+    (a, ga, info), (b, gb, _) = res["cpu", torch.float32], res["torch", torch.float32]
     assert int(info["visible"].sum()) > 60
     assert float((a - 0.5).abs().mean()) > 0.01  # the view is not empty
     assert torch.allclose(a, b, atol=1e-5)
     for k in ga:
         assert _rel(ga[k], gb[k]) < RTOL, k
+    # Against float64: a needle's rotation gradient is the small rest of its conic gradient, so it shows how a
+    # backward rounds (the entry-wise inverse-covariance form was 6-9e-5 off here, the torch reference ~1e-5).
+    g64 = res["torch", torch.float64][1]
+    for k in ("quats", "scales", "means"):
+        assert _rel(ga[k], g64[k]) < 3e-5, k
 
 
 def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):

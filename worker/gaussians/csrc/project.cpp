@@ -260,17 +260,16 @@ std::vector<torch::Tensor> project_backward(torch::Tensor means, torch::Tensor q
     const v8i inx = (e.u > -cam.lx0) & (e.u < cam.lx1), iny = (e.v > -cam.ly0) & (e.v < cam.ly1);
     const v8f* M = e.M;
     const v8f det_raw = e.a * e.c - e.b * e.b;
-    const v8f det = vmax(splat(1e-12f), det_raw);
-    const v8f A = e.c / det, B = -e.b / det, C = e.a / det;  // inverse covariance
-    // dL/dSigma = -Sinv G Sinv with G = [[gA, gB/2], [gB/2, gC]]
+    const v8f idet = 1.f / vmax(splat(1e-12f), det_raw);
+    // conic = (c, -b, a) / det. The gradient through det is a scalar times (c, -2b, a), so it keeps the shape
+    // of the inverse covariance: for a needle that is ~ n n^T across it, and the rotation's gradient reads the
+    // small rest. The entry-wise -Sinv G Sinv rounded each entry apart and lost that: quaternion gradients
+    // 1e-4 off (relative) on needles, 10x the torch reference's error against float64. det clamped: no det term.
     const v8f GC0 = gather8(GC, row, 3, 0), GC1 = gather8(GC, row, 3, 1), GC2 = gather8(GC, row, 3, 2);
-    const v8f gA = GC0, gB = 0.5f * GC1, gC = GC2;
-    const v8f X00 = A * gA + B * gB, X01 = A * gB + B * gC, X10 = B * gA + C * gB, X11 = B * gB + C * gC;
-    const v8f Y00 = X00 * A + X01 * B, Y01 = X00 * B + X01 * C, Y11 = X10 * B + X11 * C;
-    // det clamped: conic = (c, -b, a) / const
     const v8i unclamped = det_raw > 1e-12f;
-    const v8f ga = unclamped ? -Y00 : GC2 / det, gc = unclamped ? -Y11 : GC0 / det;
-    const v8f gb = unclamped ? -2.f * Y01 : -GC1 / det;  // b appears at (0,1) and (1,0)
+    const v8f gdet = unclamped ? -(GC0 * e.c - GC1 * e.b + GC2 * e.a) * idet * idet : zero;
+    const v8f ga = GC2 * idet + gdet * e.c, gc = GC0 * idet + gdet * e.a;
+    const v8f gb = -GC1 * idet - 2.f * e.b * gdet;  // b appears at (0,1) and (1,0)
     // cov = M M^T: dL/dM = 2 Gs M with Gs = [[ga, gb/2], [gb/2, gc]]
     v8f gM[6];
     for (int j = 0; j < 3; ++j) {
