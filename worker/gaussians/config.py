@@ -198,11 +198,11 @@ PRESETS: dict[str, GaussiansConfig] = {
     # full-resolution evaluations: 0.17 dB or more gained there gets 1.4× the time (≤ 840 s). Lego's windows
     # gained 0.21-0.43 dB in ten runs (sessions 20-23) and its extension paid (+0.61 dB, paired, session 20);
     # fox's gained -0.23 to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on
-    # its validation views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
-    # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
-    # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90,
-    # 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest
-    # tunes the bands kept
+    # its validation views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds
+    # together gain under 0.2 dB on the validation views at the resolution trained, and training stops at a
+    # plateau; the SH bands are kept only on the gaussians holding the smallest share of the view-dependent
+    # energy (80, 90, 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so
+    # that the rest tunes the bands kept
     "auto": GaussiansConfig(
         preset="auto", max_seconds=840.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.4,
         budget_per_view=1400.0, min_budget=20_000,
