@@ -168,7 +168,7 @@ def test_needles_across_many_tiles_render_as_the_reference_does(ext):
     for k in ga:
         assert _rel(ga[k], gb[k]) < RTOL, k
     # Against float64: a needle's rotation gradient is the small rest of its conic gradient, so it shows how a
-    # backward rounds (the entry-wise inverse-covariance form was 6-9e-5 off here, the torch reference ~1e-5).
+    # backward rounds (the entry-wise inverse-covariance form was 9.1e-5 off here, the torch reference 7.8e-6).
     g64 = res["torch", torch.float64][1]
     for k in ("quats", "scales", "means"):
         assert _rel(ga[k], g64[k]) < 3e-5, k
