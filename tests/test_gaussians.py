@@ -640,13 +640,14 @@ def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(
     scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
     cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
     assert cfg.early_full_res and cfg.res_switch_db == 0 and cfg.grow_window == 2
+    assert cfg.res_gap_db == 2.0 and cfg.res_gap_from == 0.25
     tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     tr.fresh()
     f = 0.3
     assert tr.res_scale(f) == 0.5  # the schedule's full resolution is at 0.7
 
-    def point(t, full, scale):  # full-resolution PSNR, evaluated while training at `scale`
-        return {"t": t, "psnr": full, "judge_psnr": full + 3, "judge_scale": scale, "n_gaussians": 500}
+    def point(t, full, scale, gap=0.5):  # full-resolution PSNR, evaluated while training at `scale`
+        return {"t": t, "psnr": full, "judge_psnr": full + gap, "judge_scale": scale, "n_gaussians": 500}
 
     # the full-resolution PSNR climbs while training at half resolution (fox): the cheap steps go on
     tr.curve = [point(0.0, 10.0, 0.25), point(10.0, 26.0, 0.5), point(20.0, 26.8, 0.5), point(30.0, 27.0, 0.5)]
@@ -665,9 +666,23 @@ def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(
     tr.curve.append(point(40.0, 27.6, 0.5))
     tr._gate_resolution(f)
     sw = tr.res_switch
-    assert sw["from_scale"] == 0.5 and sw["gain_db"] == pytest.approx(-0.3) and sw["t"] == 40.0
-    assert tr.res_scale(f) == 1.0 and tr.res_scale(0.01) == 1.0
+    assert sw["rule"] == "gain" and sw["from_scale"] == 0.5 and sw["gain_db"] == pytest.approx(-0.3)
+    assert sw["t"] == 40.0 and tr.res_scale(f) == 1.0 and tr.res_scale(0.01) == 1.0
     assert tr.state()["res_switch"] == sw
+    # the views read far sharper at the resolution trained than at full (lego: 3-5 dB): full resolution
+    # from that evaluation on, however the full-resolution PSNR climbs, but not before res_gap_from
+    tr.res_switch = None
+    climbing = [point(0.0, 10.0, 0.25), point(10.0, 26.0, 0.5), point(20.0, 26.8, 0.5)]
+    tr.curve = climbing + [point(30.0, 27.6, 0.5, gap=1.9)]
+    tr._gate_resolution(f)
+    assert tr.res_switch is None  # under the bar
+    tr.curve = climbing + [point(30.0, 27.6, 0.5, gap=3.5)]
+    tr._gate_resolution(cfg.res_gap_from - 0.01)
+    assert tr.res_switch is None  # too early in the schedule
+    tr._gate_resolution(f)
+    sw = tr.res_switch
+    assert sw["rule"] == "gap" and sw["gap_db"] == pytest.approx(3.5) and sw["from_scale"] == 0.5
+    assert tr.res_scale(f) == 1.0
     # the fixed presets follow their schedule
     assert not make_config("balanced").early_full_res
 
@@ -680,7 +695,7 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
 
     scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
     cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
-    assert cfg.extend_db == 0.17 and cfg.extend_to == 1.4
+    assert cfg.extend_db == 0.17 and cfg.extend_to == 1.48
     assert make_config("balanced").extend_db == 0 and make_config("quality").extend_db == 0
 
     def trainer():
@@ -715,14 +730,14 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     tr.curve += [point(t2 + 1, 26.0, 1.0)]
     tr._gate_time((t2 + 1) / planned)
     assert not tr.extension["extended"] and tr.max_seconds == planned
-    # still climbing (lego's +0.21 and +0.30 dB): 1.4× the time, the clock continuous at the decision and 1 at the end
+    # still climbing (lego's +0.21 and +0.30 dB): 1.48× the time, the clock continuous at the decision and 1 at the end
     tr = trainer()
     tr.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
     tr.elapsed = t2
     f0 = tr.frac()
     tr._gate_time(f0)
     ext = tr.extension
-    assert ext["extended"] and ext["until"] == pytest.approx(1.4 * planned) and tr.max_seconds == ext["until"]
+    assert ext["extended"] and ext["until"] == pytest.approx(cfg.extend_to * planned) and tr.max_seconds == ext["until"]
     assert tr.frac() == pytest.approx(f0)
     tr.elapsed = (t2 + ext["until"]) / 2
     assert tr.frac() == pytest.approx(f0 + (1 - f0) / 2)
@@ -1221,3 +1236,28 @@ def test_textureless_views_fall_back_to_random_points(tmp_path, datasets):
     assert "points triangulated" in tr.init["triangulation"]["reason"]
     tr.fresh()
     assert tr.n == 700
+
+
+def test_validation_views_wait_for_the_time_check_before_joining_training(tmp_path, datasets):
+    """auto's validation views join training at val_rejoin_at, but only once the time check that reads them has
+    decided: a run whose check is still to come keeps them held out (fox's check falls at ~0.81 of its time)."""
+    from worker.gaussians.trainer import Trainer
+
+    scene = _tiny_lego(datasets, n_train=10, n_test=1, factor=0.5)
+    cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
+    assert cfg.val_rejoin_at == 0.85 and cfg.sh_prune_at < cfg.val_rejoin_at
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    assert tr.val_views and tr.max_seconds < cfg.max_seconds  # the views' time: an estimate still to check
+    tr.growth.update(stopped="budget", n=tr.n)
+    tr.sh_pruning = {"from": 3, "to": 3}
+    assert not tr._rules_done(0.9)
+    tr.extension = {"extended": False}
+    assert tr._rules_done(0.9)
+    # a budget asked for has no check to wait for
+    fixed = Trainer(scene, tmp_path / "b", make_config("auto", {"init_points": "random", "max_seconds": 60}),
+                    StageContext(out_dir=tmp_path / "b"))
+    fixed.fresh()
+    fixed.growth.update(stopped="budget", n=fixed.n)
+    fixed.sh_pruning = {"from": 3, "to": 3}
+    assert fixed._rules_done(0.9)

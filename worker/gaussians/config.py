@@ -110,6 +110,14 @@ class GaussiansConfig:
     # and a bar of 0.05 a round switched a fox run at that window (29.52 dB against 30.36 and 30.89)
     early_full_res: bool = False
     res_switch_db: float = 0.0
+    # > 0 (with early_full_res and judge_res="train"): full resolution also comes early at an evaluation at or
+    # after res_gap_from of the schedule where the validation views' PSNR at the resolution trained exceeds
+    # their full-resolution PSNR by res_gap_db or more: the views hold detail the reduced resolution cannot
+    # show, so its steps sharpen a picture the output never shows. Lego (sharp renders) trained at half
+    # resolution read 3.0-5.0 dB over its full-resolution PSNR from its first evaluation there; fox (phone
+    # video) 0.42-0.54 (session 24's runs)
+    res_gap_db: float = 0.0
+    res_gap_from: float = 0.25
     # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
     # learned with the scene. "auto" refines known poses (not those our own SfM has just bundle-adjusted, nor a
     # COLMAP model's) when the points triangulated from them reproject worse than pose_refine_px on average:
@@ -190,24 +198,29 @@ PRESETS: dict[str, GaussiansConfig] = {
         init_random=20_000, res_schedule=((0.0, 0.25), (0.04, 0.5), (0.15, 1.0)), densify_until_frac=0.5,
         densify_from_step=50, eval_points=20, checkpoint_seconds=120.0, ssim_from_frac=0.3),
     # sized from the scene's views: 1,400 gaussians and 6 s of training a view (fox, 43 views: 60k, 258 s;
-    # lego, 100: 140k, 600 s), capped at 840 s. Balanced's schedule in that time, but at half resolution
-    # until 0.7 of it: fox at 60k in 270 s scored 30.90 dB against 30.32 with full resolution from 0.45
-    # (docs/benchmarks/suites/README.md, session 18). Full resolution comes early where two rounds at half
-    # resolution lose PSNR at full resolution (lego did, before the dilation scaled with the view; since
-    # then, session 19, no run has switched). The views' time is checked once, at the first window of two
-    # full-resolution evaluations: 0.17 dB or more gained there gets 1.4× the time (≤ 840 s). Lego's windows
-    # gained 0.21-0.43 dB in ten runs (sessions 20-23) and its extension paid (+0.61 dB, paired, session 20);
-    # fox's gained -0.23 to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on
-    # its validation views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds
-    # together gain under 0.2 dB on the validation views at the resolution trained, and training stops at a
-    # plateau; the SH bands are kept only on the gaussians holding the smallest share of the view-dependent
-    # energy (80, 90, 95 or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so
-    # that the rest tunes the bands kept
+    # lego, 100: 140k, 600 s), capped at 888 s (under half of quality's 1800). Balanced's schedule in that
+    # time, but at half resolution until 0.7 of it: fox at 60k in 270 s scored 30.90 dB against 30.32 with full
+    # resolution from 0.45 (docs/benchmarks/suites/README.md, session 18). Full resolution comes early where
+    # two rounds at half resolution lose PSNR at full resolution (no run has since the dilation scaled with the
+    # view, session 19), or from 0.25 of the time where the validation views read 2 dB or more over their
+    # full-resolution PSNR at half resolution (lego's sharp renders: 3-5 dB; fox: ~0.5, so it keeps its cheap
+    # steps). The views' time is checked once, at the first window of two full-resolution evaluations after
+    # growth: 0.17 dB or more gained there gets 1.48× the time (≤ 888 s). Lego's windows gained 0.21-0.43 dB
+    # in ten runs (sessions 20-23) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23
+    # to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
+    # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
+    # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
+    # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95
+    # or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes
+    # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
+    # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
+    # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs)
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=840.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.4,
+        preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48,
         budget_per_view=1400.0, min_budget=20_000,
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
-        judge_res="train", eval_before_densify=True, eval_from="train", early_full_res=True,
+        judge_res="train", eval_before_densify=True, eval_from="train", val_rejoin_at=0.85, early_full_res=True,
+        res_gap_db=2.0, res_gap_from=0.25,
         sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
         early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
         res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,
@@ -217,8 +230,8 @@ PRESETS: dict[str, GaussiansConfig] = {
 OPTIONS: list[dict[str, Any]] = [
     {"name": "preset", "type": "choice", "default": "balanced", "choices": list(PRESETS), "min": None,
      "max": None, "help": "Budget: preview (~1.5 min), balanced (~10 min), quality (~30 min), auto (sized from "
-                          "the scene's views: 6 s and 1,400 gaussians a view, 1.4× the time where held-out PSNR "
-                          "still climbs at full resolution, ≤ 14 min; grows while held-out PSNR improves, stops "
+                          "the scene's views: 6 s and 1,400 gaussians a view, 1.48× the time where held-out PSNR "
+                          "still climbs at full resolution, ≤ 15 min; grows while held-out PSNR improves, stops "
                           "at a plateau)."},
     {"name": "max_seconds", "type": "float", "default": None, "min": 5, "max": 86_400, "choices": None,
      "help": "Training wall-time budget in seconds (overrides the preset's)."},

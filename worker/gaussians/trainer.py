@@ -817,19 +817,29 @@ class Trainer:
         over the last grow_window evaluations, all made while training at one reduced scale, the
         full-resolution held-out PSNR gained less than res_switch_db a round. A model trained at half
         resolution may sharpen at half resolution and not at full (lego), and then every cheap step is
-        wasted; where it gains at full resolution too (fox), the cheap steps go on to the schedule's switch."""
+        wasted; where it gains at full resolution too (fox), the cheap steps go on to the schedule's switch.
+        Also (res_gap_db) once the validation views at the resolution trained read res_gap_db over their
+        full-resolution PSNR: the scene has detail past that resolution (lego: 3-5 dB; fox: ~0.5)."""
         c = self.cfg
         w = max(1, c.grow_window)
         if self.res_switch is not None or len(self.curve) < w + 1 or self.res_scale(f) >= 1.0:
             return
+        cur = self.curve[-1]
+        if c.res_gap_db > 0 and f >= c.res_gap_from and "judge_psnr" in cur and self._trained_scale(cur) < 1.0:
+            gap = cur["judge_psnr"] - cur["psnr"]
+            if gap >= c.res_gap_db:  # detail the reduced resolution cannot show: its steps are spent on it
+                self.res_switch = {"t": cur["t"], "step": self.step, "frac": round(f, 4), "rule": "gap",
+                                   "gap_db": round(gap, 4), "bar_db": c.res_gap_db,
+                                   "from_scale": self._trained_scale(cur)}
+                return
         last = self.curve[-(w + 1):]
         scales = {self._trained_scale(x) for x in last}
         if len(scales) > 1:  # a window across a change of training scale says nothing of either
             return
         gain = last[-1]["psnr"] - last[0]["psnr"]
         if gain < c.res_switch_db * w:
-            self.res_switch = {"t": last[-1]["t"], "step": self.step, "frac": round(f, 4), "gain_db": round(gain, 4),
-                               "from_scale": next(iter(scales)), "window": w}
+            self.res_switch = {"t": last[-1]["t"], "step": self.step, "frac": round(f, 4), "rule": "gain",
+                               "gain_db": round(gain, 4), "from_scale": next(iter(scales)), "window": w}
 
     def _trained_scale(self, point: dict[str, Any]) -> float:
         """The resolution scale being trained at a curve point (recorded where judge_res is "train")."""
@@ -1009,11 +1019,13 @@ class Trainer:
                 "sparse_cost_db": tried[str(kept)]}
 
     def _rules_done(self, f: float) -> bool:
-        """Whether every rule that reads the validation views has decided: the count no longer grows and the
-        SH bands (where the preset prunes them) are pruned."""
+        """Whether every rule that reads the validation views has decided: the count no longer grows, the SH
+        bands (where the preset prunes them) are pruned and the time check (where there is one) has been made."""
         c = self.cfg
         grown = bool(self.growth["stopped"]) or f >= c.densify_until_frac
-        return grown and (c.sh_prune_db <= 0 or self.sh_pruning is not None)
+        timed = (c.extend_db <= 0 or c.seconds_per_view <= 0 or self.extension is not None
+                 or self.refine is not None or self.max_seconds >= c.max_seconds)
+        return grown and timed and (c.sh_prune_db <= 0 or self.sh_pruning is not None)
 
     @property
     def _val_trained(self) -> bool:
