@@ -145,7 +145,8 @@ def chart(rows: list[dict[str, Any]], out: Path) -> None:
     for axes, ds in zip(grid, sets, strict=True):
         here = [r for r in ok if r["dataset"] == ds]
         for r in here:
-            c = r.get("curve") or []
+            # points after the validation views joined training (val_trained) read views being fit: not held out
+            c = [x for x in r.get("curve") or [] if not x.get("val_trained")]
             if c:
                 axes[0].plot([x["t"] for x in c], [x["psnr"] for x in c], lw=1, color=COLORS.get(r["method"]),
                              ls={"preview": ":", "balanced": "--", "quality": "-", "auto": "-."}.get(r["preset"]),
