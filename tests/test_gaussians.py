@@ -190,6 +190,34 @@ def test_an_off_centre_window_renders_the_window_of_the_whole_view(ext):
     assert float(full.std()) > 0.05  # the view is not empty
 
 
+def test_a_tile_mask_renders_and_differentiates_only_its_tiles(ext):
+    """Tiles left out of the mask are the background, with no pairs and no gradient; those in it render and
+    differentiate exactly as in the whole view (their lists are the same), on the native backend and the
+    torch reference alike."""
+    cam = _cam(70, 52)  # 5 x 4 tiles, the last column and row partial
+    p = _params(200, 6)
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    mask = torch.tensor([[1, 0, 1, 1, 0], [0, 1, 0, 1, 1], [1, 1, 0, 0, 1], [0, 1, 1, 0, 1]], dtype=torch.bool)
+    assert B.tile_grid(cam.width, cam.height) == tuple(mask.shape)
+    on = B.tile_pixels(mask, cam.width, cam.height)[..., None]
+    gimg = torch.rand(cam.height, cam.width, 3, generator=torch.Generator().manual_seed(1))
+    res = {}
+    for backend, tiles in (("cpu", None), ("cpu", mask), ("torch", mask)):
+        ps = {k: v.clone().requires_grad_(True) for k, v in p.items()}
+        img, info = B.render(ps, cam, backend, bg, 3, tile_mask=tiles)
+        (img * gimg * on).sum().backward()
+        res[backend, tiles is not None] = (img.detach(), {k: v.grad for k, v in ps.items()}, info["stats"])
+    full, g_full, st_full = res["cpu", False]
+    part, g_part, st_part = res["cpu", True]
+    assert float(full.std()) > 0.05 and 0 < st_part["pairs"] < st_full["pairs"]
+    assert torch.equal(part, torch.where(on, full, bg.expand_as(full)))
+    assert torch.allclose(res["torch", True][0], part, atol=1e-5)
+    for k in g_full:
+        assert float(g_full[k].abs().max()) > 0, k
+        assert _rel(g_part[k], g_full[k]) < RTOL, k
+        assert _rel(res["torch", True][1][k], g_part[k]) < 1e-3, k
+
+
 def test_a_view_at_half_resolution_with_its_dilation_scaled_is_the_full_view_averaged_down(ext):
     """A gaussian dilated by 0.3 px² at every resolution covers four times the share of a half-resolution view
     that it covers of the full one, so what is fit at half resolution is too fine at full (lego: 24.8 dB at full
@@ -377,6 +405,19 @@ def test_short_train_improves_and_writes_outputs(trained):
     assert not any(k == "warning" and d.get("code") == "OUTLIER_VIEWS" for k, d in events)
 
 
+def test_steps_render_the_tiles_that_hold_the_error_and_still_learn_the_view(tmp_path, datasets, ext):
+    """tile_keep: after a view's first step at a resolution, its steps render the tiles holding that share of
+    its error and a draw of the rest, fewer tiles than the view has, and training still fits the scene."""
+    scene = _tiny_lego(datasets, n_train=6, n_test=2)
+    m = train(scene, tmp_path, "preview", {**FAST, "max_steps": 200, "tile_keep": 0.6, "tile_rest": 0.25},
+              StageContext(out_dir=tmp_path, threads=2, resume=False))
+    ts = m["tile_sampling"]
+    assert ts["keep"] == 0.6 and ts["steps"] > 100  # views' first steps at each resolution render everything
+    assert 0.2 < ts["rendered_share"] < 0.85
+    assert m["curve"][-1]["psnr"] > m["curve"][0]["psnr"] + 3
+    assert m["profile_ms_per_step"]["tiles"] > 0
+
+
 def test_an_unrelated_photo_among_the_training_views_is_named_in_a_warning(tmp_path, datasets):
     """A photo of another scene, posed 15° off a real view (as the stability suite mixes one in), cannot be fit
     by the gaussians the other views agree on: the job succeeds and warns OUTLIER_VIEWS with its name."""
@@ -514,9 +555,11 @@ class _CancelAfter(StageContext):
             raise Canceled()
 
 
-def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext):
+@pytest.mark.parametrize("tile_keep", [0.0, 0.6])
+def test_resume_from_checkpoint_is_exact(tmp_path, datasets, ext, tile_keep):
     scene = _tiny_lego(datasets, n_train=6, n_test=2)
-    opts = {**FAST, "max_steps": 60, "eval_points": 2, "pose_refine": "on"}  # the poses resume too
+    # the poses resume too, and the views' tile error maps where steps render part of their view
+    opts = {**FAST, "max_steps": 60, "eval_points": 2, "pose_refine": "on", "tile_keep": tile_keep}
     ref = tmp_path / "ref"
     train(scene, ref, "preview", opts, StageContext(out_dir=ref, threads=1, resume=False))
     run = tmp_path / "run"
@@ -743,6 +786,15 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     assert tr.frac() == pytest.approx(f0 + (1 - f0) / 2)
     tr.elapsed = ext["until"]
     assert tr.frac() == pytest.approx(1.0)
+    # a window that ends at the round of growth that filled the budget is not the one read: the next is
+    grown = trainer()
+    grown.growth.update(stopped="budget", t=t2)
+    grown.curve = [point(t1, 25.0, 1.0), point(t2, 24.97, 1.0)]
+    grown._gate_time(t2 / planned)
+    assert grown.extension is None
+    grown.curve += [point(t2 + 1, 26.2, 1.0)]
+    grown._gate_time((t2 + 1) / planned)
+    assert grown.extension["extended"] and grown.extension["gain_db"] == pytest.approx(1.23)
     st = tr.state()
     resumed = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     resumed.load(st)

@@ -184,7 +184,7 @@ class _FusedRender(torch.autograd.Function):
     """cpu backend: native projection + SH, native rasterizer, native backward of both."""
 
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, sh0, shN, background, cam, sh_degree, stats):
+    def forward(ctx, means, quats, scales, opacities, sh0, shN, background, cam, sh_degree, stats, tile_mask):
         from worker.gaussians import _ext
 
         ext = _ext.load()
@@ -196,7 +196,8 @@ class _FusedRender(torch.autograd.Function):
             sh_degree, *cam_args)
         t1 = time.perf_counter()
         image, final_t, last, offsets, ids, times = ext.rasterize_forward(
-            m2, conics, colors, opac, depths, extents, background.detach(), cam.width, cam.height)
+            m2, conics, colors, opac, depths, extents, background.detach(), cam.width, cam.height,
+            _EMPTY_MASK if tile_mask is None else tile_mask)
         ctx.save_for_backward(means, quats, scales, opacities, sh0, shN, background, m2, conics, colors, opac,
                               extents, offsets, ids, final_t, last)
         ctx.cam_args = cam_args
@@ -229,10 +230,17 @@ class _FusedRender(torch.autograd.Function):
         st["raster_bwd_s"] = t1 - t0
         st["project_bwd_s"] = time.perf_counter() - t1
         st["means2d_grad"] = g_m
-        return gP, gQ, gS, gO, gS0, gSN, g_bg, None, None, None
+        return gP, gQ, gS, gO, gS0, gSN, g_bg, None, None, None, None
 
 
 NEAR = 0.01
+TILE = 16  # the native rasterizer's tile side (csrc/raster.cpp)
+_EMPTY_MASK = torch.empty(0, dtype=torch.uint8)
+
+
+def tile_grid(width: int, height: int) -> tuple[int, int]:
+    """(tiles_y, tiles_x) of a view: the shape of a tile mask."""
+    return (height + TILE - 1) // TILE, (width + TILE - 1) // TILE
 
 
 def rasterize(means2d, conics, colors, opacities, depths, extents, background, width: int, height: int,
@@ -259,16 +267,24 @@ def view_colors(params: dict[str, torch.Tensor], cam: CamT, sh_degree: int) -> t
 
 
 def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background: torch.Tensor,
-           sh_degree: int, timer: Any = None) -> tuple[torch.Tensor, dict[str, Any]]:
-    """Render the model `params` (means, log scales, quats, opacity logits, sh0 [N,1,3], shN [N,K,3])."""
+           sh_degree: int, timer: Any = None, tile_mask: torch.Tensor | None = None
+           ) -> tuple[torch.Tensor, dict[str, Any]]:
+    """Render the model `params` (means, log scales, quats, opacity logits, sh0 [N,1,3], shN [N,K,3]).
+
+    tile_mask (bool or uint8 [tiles_y, tiles_x] of 16×16 tiles, see tile_grid): only the tiles set are
+    rendered; the rest of the image is the background, with no gradient. The cpu backend skips their
+    gaussian-tile pairs in both passes (what a step saves); the others render everything and then mask.
+    """
     if backend == "cuda":
-        return _render_gsplat(params, cam, background, sh_degree)
+        image, info = _render_gsplat(params, cam, background, sh_degree)
+        return _mask_tiles(image, tile_mask, background), info
     tm = timer or _NullTimer()
     if backend == "cpu":
         stats: dict[str, Any] = {}
+        mask = None if tile_mask is None else tile_mask.to(device="cpu", dtype=torch.uint8).contiguous().view(-1)
         with tm("render_fwd"):
             image = _FusedRender.apply(params["means"], params["quats"], params["scales"], params["opacities"],
-                                       params["sh0"], params["shN"], background, cam, sh_degree, stats)
+                                       params["sh0"], params["shN"], background, cam, sh_degree, stats, mask)
         return image, {"visible": stats["visible"], "means2d": None, "stats": stats}
     with tm("project"):
         opac = torch.sigmoid(params["opacities"])
@@ -283,7 +299,19 @@ def render(params: dict[str, torch.Tensor], cam: CamT, backend: str, background:
     with tm("raster_fwd"):
         image = rasterize(means2d, conics, colors, opac, depths, extents, background, cam.width, cam.height,
                           backend, stats)
-    return image, {"visible": visible, "means2d": means2d, "stats": stats}
+    return _mask_tiles(image, tile_mask, background), {"visible": visible, "means2d": means2d, "stats": stats}
+
+
+def tile_pixels(tile_map: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """A per-tile map [tiles_y, tiles_x] as a per-pixel one [height, width]."""
+    return tile_map.repeat_interleave(TILE, 0).repeat_interleave(TILE, 1)[:height, :width]
+
+
+def _mask_tiles(image: torch.Tensor, tile_mask: torch.Tensor | None, background: torch.Tensor) -> torch.Tensor:
+    if tile_mask is None:
+        return image
+    on = tile_pixels(tile_mask.to(image.device).bool(), image.shape[1], image.shape[0])
+    return torch.where(on[..., None], image, background.to(image)[None, None].expand_as(image))
 
 
 def _render_gsplat(params, cam: CamT, background, sh_degree):

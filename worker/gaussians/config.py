@@ -118,6 +118,13 @@ class GaussiansConfig:
     # video) 0.42-0.54 (session 24's runs)
     res_gap_db: float = 0.0
     res_gap_from: float = 0.25
+    # > 0: a training step renders only part of its view: the 16×16 tiles that held tile_keep of the view's
+    # L1 error when it was last rendered at this resolution, and each of the other tiles with probability
+    # tile_rest, its loss weighted 1/tile_rest (the step's gradient is then the full view's in expectation).
+    # Tiles not rendered cost no gaussian-tile pairs in either pass. A view's first step at a resolution
+    # renders all of it (0 = every tile, every step)
+    tile_keep: float = 0.0
+    tile_rest: float = 0.25
     # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
     # learned with the scene. "auto" refines known poses (not those our own SfM has just bundle-adjusted, nor a
     # COLMAP model's) when the points triangulated from them reproject worse than pose_refine_px on average:
@@ -220,7 +227,7 @@ PRESETS: dict[str, GaussiansConfig] = {
         budget_per_view=1400.0, min_budget=20_000,
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         judge_res="train", eval_before_densify=True, eval_from="train", val_rejoin_at=0.85, early_full_res=True,
-        res_gap_db=2.0, res_gap_from=0.25,
+        res_gap_db=2.0, res_gap_from=0.25, tile_keep=0.6, tile_rest=0.25,
         sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
         early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
         res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,

@@ -21,7 +21,16 @@ from worker.context import StageContext, free_cores, write_json
 from worker.errors import Canceled, PipelineError, Warning_
 from worker.evaluate import evaluate_views, psnr
 from worker.gaussians import export as gexport
-from worker.gaussians.backends import BLUR, CamT, l1_ssim_loss, pick_backend, render
+from worker.gaussians.backends import (
+    BLUR,
+    TILE,
+    CamT,
+    l1_ssim_loss,
+    pick_backend,
+    render,
+    tile_grid,
+    tile_pixels,
+)
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.poses import PoseRefiner
 from worker.native import heap_reuse
@@ -465,6 +474,8 @@ class Trainer:
         self.resumed_from: int | None = None
         self.poses = self._pose_refiner()
         self.view_loss: dict[int, tuple[float, float]] = {}
+        self.tile_err: dict[int, tuple[float, torch.Tensor]] = {}
+        self.tile_stats = {"steps": 0, "tiles": 0, "rendered": 0}
 
     def _pose_refiner(self) -> PoseRefiner | None:
         c = self.cfg
@@ -496,7 +507,7 @@ class Trainer:
                 "compaction": self.compaction,
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
                 "view_loss": self.view_loss, "rejoined": self.rejoined, "res_switch": self.res_switch,
-                "extension": self.extension,
+                "extension": self.extension, "tile_err": self.tile_err, "tile_stats": self.tile_stats,
                 "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
@@ -527,6 +538,8 @@ class Trainer:
         self.rejoined = st.get("rejoined")  # the views themselves are appended once the images are loaded
         self.res_switch = st.get("res_switch")
         self.extension = st.get("extension")
+        self.tile_err = dict(st.get("tile_err") or {})
+        self.tile_stats = dict(st.get("tile_stats") or {"steps": 0, "tiles": 0, "rendered": 0})
         if self.extension and self.extension.get("extended"):
             self.max_seconds = float(self.extension["until"])
 
@@ -851,7 +864,7 @@ class Trainer:
         switch), a gain of extend_db or more means the model is still being made, not polished, and the run
         gets extend_to × its planned time (at most max_seconds), the rest of every schedule (learning rate,
         SH) stretched over it. Lego's window gained 0.30 dB, and its 840 s scored 33.28 dB against 32.67 in the
-        planned 600 (paired, session 20); fox's gained 0.05 and it kept its 258 s."""
+        planned 600 (paired, session 20); fox's gained 0.05 and it kept its 258 s. The window lies after growth."""
         c = self.cfg
         if self.extension is not None or self.refine is not None or self._val_trained or len(self.curve) < 2:
             return
@@ -861,6 +874,12 @@ class Trainer:
             return  # while the count grows, a gain says more about the growth than about the time
         prev, cur = self.curve[-2], self.curve[-1]
         if self.res_scale(f) < 1.0 or not all(self._trained_scale(x) >= 1.0 and x["t"] > 0 for x in (prev, cur)):
+            return
+        # the window starts once the count is fixed: a window whose end is the last round of growth reads that
+        # round's new, unsettled gaussians (lego: -0.03 dB from 267 to 300 s where its count filled the budget at
+        # 300, then +1.19 by 337; session 25's same window read +0.37)
+        grown = self.growth.get("t") if self.growth["stopped"] else c.densify_until_frac * self.max_seconds
+        if prev["t"] < grown:
             return
         gain = cur["psnr"] - prev["psnr"]
         ext: dict[str, Any] = {"extended": gain >= c.extend_db, "gain_db": round(gain, 4), "bar_db": c.extend_db,
@@ -1082,10 +1101,21 @@ class Trainer:
             self.opt.lrs.update(self._lrs(f))
         deg = self.sh_degree(f)
         rp, dpose = self.poses.moved(i, p) if self.poses is not None else (p, None)
-        image, info = render(rp, camt, self.backend, bg, deg, timer=tm)
+        tiles = None
+        if cfg.tile_keep > 0:
+            with tm("tiles"):
+                tiles = self._tile_plan(i, scale)
+        image, info = render(rp, camt, self.backend, bg, deg, timer=tm,
+                             tile_mask=None if tiles is None else tiles > 0)
         with tm("loss"):
+            pred = image
+            if tiles is not None:
+                # tiles not rendered take the target (no loss, no gradient); those sampled among the rest count
+                # 1/tile_rest, so that the step's gradient is the full view's in expectation
+                wpx = tile_pixels(tiles, cam.width, cam.height)[..., None].to(image)
+                pred = torch.where(wpx > 0, image * wpx + (image * (1.0 - wpx)).detach(), gt)
             w = cfg.ssim_weight if f >= cfg.ssim_from_frac else 0.0
-            loss = l1_ssim_loss(image, gt, w, self.backend)
+            loss = l1_ssim_loss(pred, gt, w, self.backend)
             if cfg.opacity_reg > 0:
                 loss = loss + cfg.opacity_reg * torch.sigmoid(p["opacities"]).mean()
             if cfg.scale_reg > 0:
@@ -1114,9 +1144,56 @@ class Trainer:
             self.opt.step()
             if dpose is not None:
                 self.poses.step(i, dpose.grad, 0.1 ** f)
+        if cfg.tile_keep > 0:
+            with tm("tiles"):
+                self._tile_update(i, scale, cam, image.detach(), gt, tiles)
         self.step += 1
         self.last_loss = float(loss.detach())
         self.view_loss[i] = (self.last_loss, scale)  # each view's latest loss: views the model cannot fit
+
+    def _tile_plan(self, i: int, scale: float) -> torch.Tensor | None:
+        """Which tiles of view i this step renders, as weights [tiles_y, tiles_x] (0 = not rendered), or None
+        (all of them): the tiles holding tile_keep of the view's error where it was last measured at this
+        scale, each of the rest with probability tile_rest (weighted 1/tile_rest)."""
+        cfg = self.cfg
+        rec = self.tile_err.get(i)
+        if rec is None or rec[0] != scale:
+            return None
+        err = rec[1].reshape(-1)
+        total = float(err.sum())
+        if not total > 0:
+            return None
+        val, order = torch.sort(err, descending=True)
+        n_top = int(torch.searchsorted(torch.cumsum(val, 0), cfg.tile_keep * total)) + 1
+        top = torch.zeros_like(err, dtype=torch.bool)
+        top[order[:n_top]] = True
+        drawn = torch.rand(err.shape, generator=self.gen) < cfg.tile_rest
+        weights = torch.where(top, 1.0, torch.where(drawn, 1.0 / cfg.tile_rest, 0.0))
+        st = self.tile_stats
+        st["steps"] += 1
+        st["tiles"] += err.numel()
+        st["rendered"] += int((weights > 0).sum())
+        return weights.reshape(rec[1].shape)
+
+    def _tile_summary(self) -> dict[str, Any] | None:
+        st, cfg = self.tile_stats, self.cfg
+        if cfg.tile_keep <= 0:
+            return None
+        return {"keep": cfg.tile_keep, "rest": cfg.tile_rest, "steps": st["steps"],
+                "rendered_share": round(st["rendered"] / st["tiles"], 4) if st["tiles"] else None}
+
+    @torch.no_grad()
+    def _tile_update(self, i: int, scale: float, cam: Camera, image: torch.Tensor, gt: torch.Tensor,
+                     tiles: torch.Tensor | None) -> None:
+        """Each rendered tile's L1 error (summed over its pixels) as view i's error map at this scale."""
+        ty, tx = tile_grid(cam.width, cam.height)
+        e = (image - gt).abs().sum(-1).cpu()
+        e = torch.nn.functional.pad(e, (0, tx * TILE - cam.width, 0, ty * TILE - cam.height))
+        e = e.reshape(ty, TILE, tx, TILE).sum(dim=(1, 3))
+        rec = self.tile_err.get(i)
+        if tiles is not None and rec is not None and rec[0] == scale:
+            e = torch.where(tiles.cpu() > 0, e, rec[1])
+        self.tile_err[i] = (scale, e)
 
     # -- final evaluation and exports
     def finish(self) -> dict[str, Any]:
@@ -1163,7 +1240,7 @@ class Trainer:
             "train_cpu_seconds": round(self.cpu_seconds, 3), "load_average": _loadavg(),
             "steps": self.step, "n_gaussians": self.n, "budget_gaussians": self.budget, "sizing": self.sizing,
             "init": self.init, "val_views": self.val_views, "val_rejoined": self.rejoined,
-            "res_switch": self.res_switch, "extension": self.extension,
+            "res_switch": self.res_switch, "extension": self.extension, "tile_sampling": self._tile_summary(),
             "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
             "pose_refine": {"mode": cfg.pose_refine, "refined": self.poses is not None,
                             "reproj_px": self.pose_reproj_px,

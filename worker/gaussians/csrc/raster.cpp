@@ -75,8 +75,9 @@ struct Bins {
   torch::Tensor ids;      // [M] int32, per tile front to back
 };
 
+// tile_on: nullptr, or one byte a tile (0 = the tile is not rendered: its list stays empty)
 Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, const torch::Tensor& extents,
-                   int width, int height) {
+                   int width, int height, const uint8_t* tile_on) {
   const int64_t n = means2d.size(0);
   const int tx = (width + TILE - 1) / TILE, ty = (height + TILE - 1) / TILE;
   const int ntiles = tx * ty;
@@ -116,7 +117,8 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     for (int64_t k = lo; k < hi; ++k) {
       const int32_t* r = rect.data() + 4 * order[k];
       for (int y = r[1]; y <= r[3]; ++y)
-        for (int x = r[0]; x <= r[2]; ++x) c[y * tx + x]++;
+        for (int x = r[0]; x <= r[2]; ++x)
+          if (!tile_on || tile_on[y * tx + x]) c[y * tx + x]++;
     }
   }
   auto offsets = torch::empty({ntiles + 1}, torch::kInt32);
@@ -142,7 +144,8 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
       const int32_t g = order[k];
       const int32_t* r = rect.data() + 4 * g;
       for (int y = r[1]; y <= r[3]; ++y)
-        for (int x = r[0]; x <= r[2]; ++x) idp[s[y * tx + x]++] = g;
+        for (int x = r[0]; x <= r[2]; ++x)
+          if (!tile_on || tile_on[y * tx + x]) idp[s[y * tx + x]++] = g;
     }
   }
   return {tx, ty, offsets, ids};
@@ -249,17 +252,28 @@ static std::vector<Rec> pack_records(const float* m, const float* ext, const flo
 }
 
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
-// tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]).
+// tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]). tile_mask: empty (every
+// tile), or uint8 [tiles_y * tiles_x] where 0 leaves a tile unrendered (its pixels the background, T = 1, no
+// pairs), so that the backward pass skips it too.
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                              torch::Tensor opacities, torch::Tensor depths, torch::Tensor extents,
-                                             torch::Tensor background, int64_t width, int64_t height) {
+                                             torch::Tensor background, int64_t width, int64_t height,
+                                             torch::Tensor tile_mask) {
   TORCH_CHECK(means2d.dtype() == torch::kFloat32, "float32 expected");
   means2d = means2d.contiguous(); conics = conics.contiguous(); colors = colors.contiguous();
   opacities = opacities.contiguous(); depths = depths.contiguous(); extents = extents.contiguous();
   background = background.contiguous();
   const int W = static_cast<int>(width), H = static_cast<int>(height);
   const double t0 = omp_get_wtime();
-  Bins bins = bin_gaussians(means2d, depths, extents, W, H);
+  const uint8_t* tile_on = nullptr;
+  if (tile_mask.defined() && tile_mask.numel() > 0) {
+    TORCH_CHECK(tile_mask.dtype() == torch::kUInt8, "tile_mask: uint8 expected");
+    TORCH_CHECK(tile_mask.numel() == static_cast<int64_t>(((W + TILE - 1) / TILE) * ((H + TILE - 1) / TILE)),
+                "tile_mask: one byte a 16x16 tile expected");
+    tile_mask = tile_mask.contiguous();
+    tile_on = tile_mask.data_ptr<uint8_t>();
+  }
+  Bins bins = bin_gaussians(means2d, depths, extents, W, H, tile_on);
   const double t1 = omp_get_wtime();
   auto image = torch::empty({H, W, 3}, torch::kFloat32);
   auto final_t = torch::empty({H, W}, torch::kFloat32);
@@ -531,7 +545,10 @@ void adam_step(torch::Tensor param, torch::Tensor grad, torch::Tensor m, torch::
 std::vector<torch::Tensor> l1_ssim_loss(torch::Tensor pred, torch::Tensor gt, double ssim_weight);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, mod) {
-  mod.def("rasterize_forward", &rasterize_forward, "tiled gaussian rasterizer, forward");
+  mod.def("rasterize_forward", &rasterize_forward, "tiled gaussian rasterizer, forward", pybind11::arg("means2d"),
+          pybind11::arg("conics"), pybind11::arg("colors"), pybind11::arg("opacities"), pybind11::arg("depths"),
+          pybind11::arg("extents"), pybind11::arg("background"), pybind11::arg("width"), pybind11::arg("height"),
+          pybind11::arg("tile_mask") = torch::empty({0}, torch::kUInt8));
   mod.def("rasterize_backward", &rasterize_backward, "tiled gaussian rasterizer, backward");
   mod.def("num_threads", &num_threads);
   mod.def("set_num_threads", &set_num_threads);
