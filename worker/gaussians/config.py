@@ -212,16 +212,18 @@ PRESETS: dict[str, GaussiansConfig] = {
     # view, session 19), or from 0.25 of the time where the validation views read 2 dB or more over their
     # full-resolution PSNR at half resolution (lego's sharp renders: 3-5 dB; fox: ~0.5, so it keeps its cheap
     # steps). The views' time is checked once, at the first window of two full-resolution evaluations after
-    # growth: 0.17 dB or more gained there gets 1.48× the time (≤ 888 s). Lego's windows gained 0.21-0.43 dB
-    # in ten runs (sessions 20-23) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23
-    # to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
+    # growth (both ends after it): 0.17 dB or more gained there gets 1.48× the time (≤ 888 s). Lego's windows
+    # gained 0.21-0.43 dB in ten runs (sessions 20-23; one ending at its last round of growth read -0.03,
+    # session 26) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23 to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
     # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
     # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95
     # or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes
     # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
     # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
-    # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs)
+    # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs).
+    # A step renders the tiles that held 0.6 of its view's error when last seen and a quarter of the rest
+    # (weighted 4×): at the end of a lego run those were 58 % of its gaussian-tile pairs (session 26)
     "auto": GaussiansConfig(
         preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48,
         budget_per_view=1400.0, min_budget=20_000,
