@@ -122,7 +122,10 @@ class GaussiansConfig:
     # L1 error when it was last rendered at this resolution, and each of the other tiles with probability
     # tile_rest, its loss weighted 1/tile_rest (the step's gradient is then the full view's in expectation).
     # Tiles not rendered cost no gaussian-tile pairs in either pass. A view's first step at a resolution
-    # renders all of it (0 = every tile, every step)
+    # renders all of it (0 = every tile, every step). No preset uses it: on lego `auto` (0.6, 0.25) made 22 %
+    # more steps in 888 s and scored 33.93 dB against 34.31 without, its validation views 0.4-1.2 dB under
+    # at equal time from the first evaluation on (session 26): a step over part of the view teaches less
+    # than its share of the pixels (Adam's second moments see the 4× weights)
     tile_keep: float = 0.0
     tile_rest: float = 0.25
     # camera pose refinement (worker/gaussians/poses.py): a rotation and translation per training view,
@@ -222,14 +225,14 @@ PRESETS: dict[str, GaussiansConfig] = {
     # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
     # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
     # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs).
-    # A step renders the tiles that held 0.6 of its view's error when last seen and a quarter of the rest
-    # (weighted 4×): at the end of a lego run those were 58 % of its gaussian-tile pairs (session 26)
+    # No tile sampling (tile_keep): at 0.6 lego made 22 % more steps in its 888 s and lost 0.4 dB on the
+    # validation views at 525 s, paired (session 26)
     "auto": GaussiansConfig(
         preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48,
         budget_per_view=1400.0, min_budget=20_000,
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         judge_res="train", eval_before_densify=True, eval_from="train", val_rejoin_at=0.85, early_full_res=True,
-        res_gap_db=2.0, res_gap_from=0.25, tile_keep=0.6, tile_rest=0.25,
+        res_gap_db=2.0, res_gap_from=0.25,
         sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
         early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
         res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,
