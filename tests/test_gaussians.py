@@ -731,14 +731,15 @@ def test_full_resolution_comes_early_once_reduced_resolution_stops_paying_at_it(
 
 
 def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, datasets):
-    """auto's time is an estimate from the views: at the first window of two full-resolution evaluations it
-    is decided once whether the run gets extend_to × it (under max_seconds), the rest of the schedules
-    stretched over the new end, continuous where the decision falls; a resumed run keeps the decision."""
+    """auto's time is an estimate from the views: at the first window of three full-resolution evaluations
+    after growth it is decided once, on the gain a round, whether the run gets extend_to × it (under
+    max_seconds), the rest of the schedules stretched over the new end, continuous where the decision falls;
+    a resumed run keeps the decision."""
     from worker.gaussians.trainer import Trainer
 
     scene = _tiny_lego(datasets, n_train=3, n_test=1, factor=0.5)
     cfg = make_config("auto", {"init_points": "random", "init_random": 500, "min_budget": 1000})
-    assert cfg.extend_db == 0.17 and cfg.extend_to == 1.48
+    assert cfg.extend_db == 0.17 and cfg.extend_to == 1.48 and cfg.extend_window == 2
     assert make_config("balanced").extend_db == 0 and make_config("quality").extend_db == 0
 
     def trainer():
@@ -753,48 +754,50 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
     planned = tr.max_seconds
     assert planned == pytest.approx(3 * cfg.seconds_per_view)
     t_full = cfg.res_schedule[-1][0] * planned  # the schedule's switch to full resolution
-    t1, t2 = t_full + 1.0, t_full + 2.0
+    t1, t2, t3 = t_full + 1.0, t_full + 2.0, t_full + 3.0
     # while the count grows (full resolution early), nothing is decided
-    tr.curve = [point(1.0, 20.0, 1.0), point(2.0, 25.0, 1.0)]
+    tr.curve = [point(1.0, 20.0, 1.0), point(1.5, 22.0, 1.0), point(2.0, 25.0, 1.0)]
     tr._gate_time(0.9 * cfg.densify_until_frac)
     assert tr.extension is None
     # half resolution, or a window across the switch: nothing decided, however much it gained
-    tr.curve = [point(1.0, 20.0, 0.5), point(2.0, 25.0, 0.5)]
+    tr.curve = [point(1.0, 20.0, 0.5), point(1.5, 22.0, 0.5), point(2.0, 25.0, 0.5)]
     tr._gate_time(2.0 / planned)
-    tr.curve = [point(t_full - 1, 20.0, 0.5), point(t1, 25.0, 1.0)]
-    tr._gate_time(t1 / planned)
-    assert tr.extension is None and tr.max_seconds == planned
-    # a first full-resolution window under the bar (fox's +0.12 dB): the planned time stands, and that was the
-    # decision
-    tr.curve += [point(t2, 25.12, 1.0)]
+    tr.curve = [point(t_full - 1, 20.0, 0.5), point(t1, 25.0, 1.0), point(t2, 25.22, 1.0)]
     tr._gate_time(t2 / planned)
-    assert tr.extension == {"extended": False, "gain_db": pytest.approx(0.12), "bar_db": 0.17, "t": t2,
-                            "frac": pytest.approx(t2 / planned), "planned": pytest.approx(planned)}
-    tr.curve += [point(t2 + 1, 26.0, 1.0)]
-    tr._gate_time((t2 + 1) / planned)
+    assert tr.extension is None and tr.max_seconds == planned
+    # fox's session-26 window: +0.22 dB in its first round, -0.05 in the next, under the bar a round: the
+    # planned time stands, and that was the decision
+    tr.curve += [point(t3, 25.17, 1.0)]
+    tr._gate_time(t3 / planned)
+    assert tr.extension == {"extended": False, "gain_db": pytest.approx(0.085), "bar_db": 0.17, "t": t3,
+                            "frac": pytest.approx(t3 / planned), "planned": pytest.approx(planned), "window": 2}
+    tr.curve += [point(t3 + 1, 26.0, 1.0)]
+    tr._gate_time((t3 + 1) / planned)
     assert not tr.extension["extended"] and tr.max_seconds == planned
-    # still climbing (lego's +0.21 and +0.30 dB): 1.48× the time, the clock continuous at the decision and 1 at the end
+    # still climbing (lego's +0.37 to +0.47 dB a round in sessions 25-26): 1.48× the time, the clock continuous
+    # at the decision and 1 at the end
     tr = trainer()
-    tr.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
-    tr.elapsed = t2
+    tr.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0), point(t3, 25.7, 1.0)]
+    tr.elapsed = t3
     f0 = tr.frac()
     tr._gate_time(f0)
     ext = tr.extension
-    assert ext["extended"] and ext["until"] == pytest.approx(cfg.extend_to * planned) and tr.max_seconds == ext["until"]
+    assert ext["extended"] and ext["gain_db"] == pytest.approx(0.35)
+    assert ext["until"] == pytest.approx(cfg.extend_to * planned) and tr.max_seconds == ext["until"]
     assert tr.frac() == pytest.approx(f0)
-    tr.elapsed = (t2 + ext["until"]) / 2
+    tr.elapsed = (t3 + ext["until"]) / 2
     assert tr.frac() == pytest.approx(f0 + (1 - f0) / 2)
     tr.elapsed = ext["until"]
     assert tr.frac() == pytest.approx(1.0)
-    # a window that ends at the round of growth that filled the budget is not the one read: the next is
+    # a window that starts before the round of growth that filled the budget is not the one read: the next is
     grown = trainer()
     grown.growth.update(stopped="budget", t=t2)
-    grown.curve = [point(t1, 25.0, 1.0), point(t2, 24.97, 1.0)]
-    grown._gate_time(t2 / planned)
+    grown.curve = [point(t1, 25.0, 1.0), point(t2, 24.97, 1.0), point(t3, 26.17, 1.0)]
+    grown._gate_time(t3 / planned)
     assert grown.extension is None
-    grown.curve += [point(t2 + 1, 26.2, 1.0)]
-    grown._gate_time((t2 + 1) / planned)
-    assert grown.extension["extended"] and grown.extension["gain_db"] == pytest.approx(1.23)
+    grown.curve += [point(t3 + 1, 26.5, 1.0)]
+    grown._gate_time((t3 + 1) / planned)
+    assert grown.extension["extended"] and grown.extension["gain_db"] == pytest.approx(0.765)
     st = tr.state()
     resumed = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
     resumed.load(st)
@@ -805,14 +808,14 @@ def test_a_run_still_improving_at_full_resolution_gets_more_time_once(tmp_path, 
                      StageContext(out_dir=tmp_path))
     capped.fresh()
     assert capped.max_seconds == pytest.approx(planned) and 1.4 * planned > 20
-    capped.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
+    capped.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0), point(t3, 25.8, 1.0)]
     capped._gate_time(0.9)
     assert capped.extension["until"] == 20 and capped.max_seconds == 20
     # and no estimate to correct where a time was asked for
     asked = Trainer(scene, tmp_path, make_config("auto", {"init_points": "random", "max_seconds": 20}),
                     StageContext(out_dir=tmp_path))
     asked.fresh()
-    asked.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0)]
+    asked.curve = [point(t1, 25.0, 1.0), point(t2, 25.4, 1.0), point(t3, 25.8, 1.0)]
     asked._gate_time(0.9)
     assert asked.extension is None and asked.max_seconds == 20
 

@@ -23,6 +23,10 @@ class GaussiansConfig:
     # still stops it. One decision a run (extension in metrics.json)
     extend_db: float = 0.0
     extend_to: float = 1.4
+    # rounds (evaluation intervals) the check's window spans, the bar then per round: one evaluation of a few
+    # validation views is noisy (fox's one-round windows read -0.23 to +0.22 dB over sessions 20-26; its
+    # +0.22 in session 26 extended it to 0.71x balanced's time, where its two-round window read +0.085)
+    extend_window: int = 1
     max_gaussians: int = 0  # 0 = from the scene: budget_factor × SfM points, clamped to [min, max]_budget
     budget_factor: float = 10.0
     min_budget: int = 20_000
@@ -214,8 +218,8 @@ PRESETS: dict[str, GaussiansConfig] = {
     # two rounds at half resolution lose PSNR at full resolution (no run has since the dilation scaled with the
     # view, session 19), or from 0.25 of the time where the validation views read 2 dB or more over their
     # full-resolution PSNR at half resolution (lego's sharp renders: 3-5 dB; fox: ~0.5, so it keeps its cheap
-    # steps). The views' time is checked once, at the first window of two full-resolution evaluations after
-    # growth (both ends after it): 0.17 dB or more gained there gets 1.48× the time (≤ 888 s). Lego's windows
+    # steps). The views' time is checked once, at the first window of three full-resolution evaluations after
+    # growth (all after it): 0.17 dB a round or more gained there gets 1.48× the time (≤ 888 s). Lego's windows
     # gained 0.21-0.43 dB in ten runs (sessions 20-23; one ending at its last round of growth read -0.03,
     # session 26) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23 to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
     # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
@@ -228,7 +232,7 @@ PRESETS: dict[str, GaussiansConfig] = {
     # No tile sampling (tile_keep): at 0.6 lego made 22 % more steps in its 888 s and lost 0.4 dB on the
     # validation views at 525 s, paired (session 26)
     "auto": GaussiansConfig(
-        preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48,
+        preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48, extend_window=2,
         budget_per_view=1400.0, min_budget=20_000,
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         judge_res="train", eval_before_densify=True, eval_from="train", val_rejoin_at=0.85, early_full_res=True,

@@ -859,9 +859,10 @@ class Trainer:
         return point.get("judge_scale", self.res_scale(point["t"] / max(self.max_seconds, 1e-9)))
 
     def _gate_time(self, f: float) -> None:
-        """Decides once whether the planned time (seconds_per_view) is enough: at the first window of two
-        held-out evaluations both at full resolution (the output's; a window across the switch to it reads the
-        switch), a gain of extend_db or more means the model is still being made, not polished, and the run
+        """Decides once whether the planned time (seconds_per_view) is enough: at the first window of
+        extend_window + 1 held-out evaluations all at full resolution (the output's; a window across the
+        switch to it reads the switch), a gain of extend_db or more a round means the model is still being
+        made, not polished, and the run
         gets extend_to × its planned time (at most max_seconds), the rest of every schedule (learning rate,
         SH) stretched over it. Lego's window gained 0.30 dB, and its 840 s scored 33.28 dB against 32.67 in the
         planned 600 (paired, session 20); fox's gained 0.05 and it kept its 258 s. The window lies after growth."""
@@ -872,8 +873,12 @@ class Trainer:
             return  # no estimate to correct, or it is the cap already
         if not (self.growth["stopped"] or f >= c.densify_until_frac):
             return  # while the count grows, a gain says more about the growth than about the time
-        prev, cur = self.curve[-2], self.curve[-1]
-        if self.res_scale(f) < 1.0 or not all(self._trained_scale(x) >= 1.0 and x["t"] > 0 for x in (prev, cur)):
+        w = max(1, c.extend_window)
+        if len(self.curve) < w + 1:
+            return
+        window = self.curve[-1 - w:]
+        prev, cur = window[0], window[-1]
+        if self.res_scale(f) < 1.0 or not all(self._trained_scale(x) >= 1.0 and x["t"] > 0 for x in window):
             return
         # the window starts once the count is fixed: a window whose end is the last round of growth reads that
         # round's new, unsettled gaussians (lego: -0.03 dB from 267 to 300 s where its count filled the budget at
@@ -881,9 +886,11 @@ class Trainer:
         grown = self.growth.get("t") if self.growth["stopped"] else c.densify_until_frac * self.max_seconds
         if prev["t"] < grown:
             return
-        gain = cur["psnr"] - prev["psnr"]
+        gain = (cur["psnr"] - prev["psnr"]) / w  # a round
         ext: dict[str, Any] = {"extended": gain >= c.extend_db, "gain_db": round(gain, 4), "bar_db": c.extend_db,
                                "t": cur["t"], "frac": round(f, 6), "planned": round(self.max_seconds, 3)}
+        if w > 1:
+            ext["window"] = w
         if ext["extended"]:
             ext["until"] = round(min(c.max_seconds, c.extend_to * self.max_seconds), 3)
             self.max_seconds = ext["until"]
