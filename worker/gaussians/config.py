@@ -126,7 +126,7 @@ class GaussiansConfig:
     # L1 error when it was last rendered at this resolution, and each of the other tiles with probability
     # tile_rest, its loss weighted 1/tile_rest (the step's gradient is then the full view's in expectation).
     # Tiles not rendered cost no gaussian-tile pairs in either pass. A view's first step at a resolution
-    # renders all of it (0 = every tile, every step). No preset uses it: on lego `auto` (0.6, 0.25) made 22 %
+    # renders all of it (0 = every tile, every step). No preset uses it: on lego `auto` (0.6, 0.25) made 13 %
     # more steps in 888 s and scored 33.93 dB against 34.31 without, its validation views 0.4-1.2 dB under
     # at equal time from the first evaluation on (session 26): a step over part of the view teaches less
     # than its share of the pixels (Adam's second moments see the 4× weights)
@@ -221,7 +221,8 @@ PRESETS: dict[str, GaussiansConfig] = {
     # steps). The views' time is checked once, at the first window of three full-resolution evaluations after
     # growth (all after it): 0.17 dB a round or more gained there gets 1.48× the time (≤ 888 s). Lego's windows
     # gained 0.21-0.43 dB in ten runs (sessions 20-23; one ending at its last round of growth read -0.03,
-    # session 26) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23 to +0.12 in five, and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
+    # session 26) and its extension paid (+0.61 dB, paired, session 20); fox's gained -0.23 to +0.12 in five,
+    # and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
     # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
     # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95
@@ -229,7 +230,7 @@ PRESETS: dict[str, GaussiansConfig] = {
     # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
     # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
     # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs).
-    # No tile sampling (tile_keep): at 0.6 lego made 22 % more steps in its 888 s and lost 0.4 dB on the
+    # No tile sampling (tile_keep): at 0.6 lego made 13 % more steps in its 888 s and lost 0.4 dB on the
     # validation views at 525 s, paired (session 26)
     "auto": GaussiansConfig(
         preset="auto", max_seconds=888.0, seconds_per_view=6.0, extend_db=0.17, extend_to=1.48, extend_window=2,
