@@ -143,17 +143,20 @@ class GaussiansConfig:
     # optimisation
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0
-    lr_means: float = 1.6e-4  # × scene extent, decays ×0.01 over the budget
+    # learning rates: twice 3DGS's (tuned for its 30k steps; these budgets make 5-16k). Lego `auto` cut to 300 s
+    # scored 32.72 dB with 3DGS's, 33.37 with 1.5× them and 33.76 with 2× (3× diverged in its first minute:
+    # 25 -> 18 dB); lr_means alone 2× gained a third of it (session 27, docs/benchmarks/suites)
+    lr_means: float = 3.2e-4  # × scene extent, decays ×0.01 over the budget
     # in a refinement window, from lr_anneal_from (the schedule's fraction) every other learning rate decays
     # geometrically to lr_anneal_to × its own by the window's end (1.0 = constant): the last steps then average
     # over the views instead of fitting the last few seen (view-dependent colour follows them most)
     lr_anneal_from: float = 1.0
     lr_anneal_to: float = 1.0
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
-    lr_opacities: float = 5e-2
-    lr_sh0: float = 2.5e-3
-    lr_shN: float = 2.5e-3 / 20
+    lr_scales: float = 1e-2
+    lr_quats: float = 2e-3
+    lr_opacities: float = 0.1
+    lr_sh0: float = 5e-3
+    lr_shN: float = 5e-3 / 20
     # densification (budgeted growth)
     densify_every: int = 100
     densify_from_step: int = 100
