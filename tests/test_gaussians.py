@@ -1053,6 +1053,45 @@ def test_learning_rates_anneal_only_inside_a_refinement_window(tmp_path, dataset
     assert tr._lrs(1.0)["means"] == tr.lr_means(1.0)  # the positions follow their own decay
 
 
+def test_divergence_returns_to_the_last_best_state_with_halved_learning_rates(tmp_path, datasets):
+    from worker.errors import PipelineError
+    from worker.gaussians.trainer import GOOD, Trainer
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
+    cfg = make_config("balanced", {**FAST, "checkpoint_seconds": 5.0, "backoff_db": 3.0, "backoff_max": 2})
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    tr.elapsed = 10.0
+    tr.curve = [{"t": 10.0, "step": 0, "psnr": 20.0, "n_gaussians": tr.n}]
+    tr._keep_good(20.0)  # the run's best so far: saved
+    assert (tmp_path / "model" / GOOD).exists() and tr.good_t == 10.0
+    saved = {k: v.detach().clone() for k, v in tr.params.items()}
+    lrs = tr._lrs(0.3)
+    # training goes on and the model breaks
+    tr.step, tr.elapsed = 50, 30.0
+    with torch.no_grad():
+        tr.params["means"].add_(1.0)
+    tr.curve.append({"t": 30.0, "step": 50, "psnr": 16.5, "n_gaussians": tr.n})
+    assert tr._diverged(16.5) and not tr._diverged(17.5) and tr._diverged(float("nan"))
+    tr.reset_step = 50  # an opacity reset dips on purpose: nothing before it counts
+    assert not tr._diverged(16.5)
+    tr.reset_step = 0
+    tr.back_off("held-out PSNR fell", 16.5)
+    assert torch.equal(tr.params["means"], saved["means"])  # the model returns ...
+    assert tr.step == 0 and tr.elapsed == 30.0  # ... the clock does not
+    assert tr._lrs(0.3) == pytest.approx({k: 0.5 * v for k, v in lrs.items()})
+    assert [p["psnr"] for p in tr.curve] == [20.0]
+    rec = tr.backoffs[0]
+    assert rec["psnr"] == 16.5 and rec["best_psnr"] == 20.0 and rec["to_step"] == 0 and rec["lr_mult"] == 0.5
+    assert [p["step"] for p in rec["dropped"]] == [50]
+    # a non-finite loss returns too; past backoff_max returns the run fails with a code
+    tr.back_off("loss nan")
+    assert tr.lr_mult == 0.25 and len(tr.backoffs) == 2
+    with pytest.raises(PipelineError) as e:
+        tr.back_off("loss nan")
+    assert e.value.code == "TRAINING_DIVERGED" and len(e.value.details["backoffs"]) == 3
+
+
 def test_compaction_drops_what_the_views_do_not_see_and_keeps_what_they_need(tmp_path, datasets, ext):
     from worker.gaussians.backends import SH_C0
     from worker.gaussians.trainer import Trainer

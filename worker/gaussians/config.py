@@ -152,6 +152,13 @@ class GaussiansConfig:
     # over the views instead of fitting the last few seen (view-dependent colour follows them most)
     lr_anneal_from: float = 1.0
     lr_anneal_to: float = 1.0
+    # divergence: a held-out PSNR backoff_db under the run's best (since its last opacity reset), or a loss that
+    # is not finite, sends the run back to the state saved at its last best evaluation (at most
+    # checkpoint_seconds of training old) with every learning rate halved; the time spent is not given back.
+    # After backoff_max such returns it fails TRAINING_DIVERGED (0 = no check: a non-finite loss fails at once).
+    # Lego `auto` at 3× these rates fell from 25.4 to 17.6 dB between its second and fourth evaluations
+    backoff_db: float = 3.0
+    backoff_max: int = 3
     lr_scales: float = 1e-2
     lr_quats: float = 2e-3
     lr_opacities: float = 0.1
@@ -228,8 +235,8 @@ PRESETS: dict[str, GaussiansConfig] = {
     # and the one a 0.1 bar extended (+0.12, session 23) gained 0.05 dB on its validation
     # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
-    # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95
-    # or 98 %) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes
+    # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95,
+    # 98 or 99 %: at twice 3DGS's learning rates lego's 98 % cost 0.07 dB, and all its bands made 34.5 MB) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes
     # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
     # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
     # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs).
@@ -241,7 +248,7 @@ PRESETS: dict[str, GaussiansConfig] = {
         max_budget=150_000, growth="while_improving", grow_min_db=0.1, grow_window=2, grow_patience=1,
         judge_res="train", eval_before_densify=True, eval_from="train", val_rejoin_at=0.85, early_full_res=True,
         res_gap_db=2.0, res_gap_from=0.25,
-        sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98), sh_prune_at=0.8,
+        sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98, 0.99), sh_prune_at=0.8,
         early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
         res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,
         densify_until_frac=0.5, ssim_weight=0.2, ssim_from_frac=0.5, checkpoint_seconds=120.0),

@@ -38,6 +38,7 @@ from worker.scene import Camera, Scene, hold_out_validation, load_image
 
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
 CKPT = "ckpt.pt"
+GOOD = "good.pt"  # the state at the last best held-out evaluation (divergence returns there)
 
 
 class Timer:
@@ -330,6 +331,10 @@ def model_arrays(params: dict[str, torch.Tensor], sh_rows: int | None = None) ->
     return g
 
 
+class _NonFinite(Exception):
+    """A training step's loss is not finite (the loop backs off, or fails TRAINING_DIVERGED)."""
+
+
 class Trainer:
     def __init__(self, scene: Scene, out_dir: Path, cfg: GaussiansConfig, ctx: StageContext):
         # eval_from="train": the held-out rules read views held out of training, not test views
@@ -377,6 +382,8 @@ class Trainer:
         # the time-budget decision (extend_db): {"extended": bool, ...}; where extended, t/frac/until remap the
         # clock from that point to the new end
         self.extension: dict[str, Any] | None = None
+        # divergence (backoff_db): the learning rates' multiplier, the returns made, good.pt's time
+        self.lr_mult, self.backoffs, self.good_t, self.reset_step = 1.0, [], None, 0
         # auto: known poses whose triangulated points show them off. The points are evidence even where too
         # few were found to start from (poses off by 2° triangulate fewer); none at all: no evidence, no refining
         tri = self.init if "mean_reproj_error" in self.init else (self.init.get("triangulation") or {})
@@ -476,6 +483,10 @@ class Trainer:
         self.view_loss: dict[int, tuple[float, float]] = {}
         self.tile_err: dict[int, tuple[float, torch.Tensor]] = {}
         self.tile_stats = {"steps": 0, "tiles": 0, "rendered": 0}
+        self.lr_mult = 1.0  # halved at each return from divergence
+        self.backoffs: list[dict[str, Any]] = []
+        self.good_t: float | None = None  # elapsed seconds of the state in good.pt
+        self.reset_step = 0  # the last opacity reset's step: PSNR dips there on purpose
 
     def _pose_refiner(self) -> PoseRefiner | None:
         c = self.cfg
@@ -493,8 +504,9 @@ class Trainer:
         # annealing toward the cap flattened lego's curve until the plateau rule stopped it (33.13 dB against 33.56)
         if c.lr_anneal_from < 1.0 and f > c.lr_anneal_from and self.refine is not None:
             k = c.lr_anneal_to ** ((f - c.lr_anneal_from) / (1.0 - c.lr_anneal_from))
-        return {"means": self.lr_means(f), "scales": k * c.lr_scales, "quats": k * c.lr_quats,
-                "opacities": k * c.lr_opacities, "sh0": k * c.lr_sh0, "shN": k * c.lr_shN}
+        lrs = {"means": self.lr_means(f), "scales": k * c.lr_scales, "quats": k * c.lr_quats,
+               "opacities": k * c.lr_opacities, "sh0": k * c.lr_sh0, "shN": k * c.lr_shN}
+        return lrs if self.lr_mult == 1.0 else {n: v * self.lr_mult for n, v in lrs.items()}
 
     def state(self) -> dict[str, Any]:
         return {"params": {k: v.detach().cpu() for k, v in self.params.items()}, "opt": self.opt.state_dict(),
@@ -508,7 +520,8 @@ class Trainer:
                 "sh_pruning": self.sh_pruning, "poses": self.poses.state_dict() if self.poses else None,
                 "view_loss": self.view_loss, "rejoined": self.rejoined, "res_switch": self.res_switch,
                 "extension": self.extension, "tile_err": self.tile_err, "tile_stats": self.tile_stats,
-                "version": 1}
+                "lr_mult": self.lr_mult, "backoffs": self.backoffs, "good_t": self.good_t,
+                "reset_step": self.reset_step, "version": 1}
 
     def load(self, st: dict[str, Any]) -> None:
         self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
@@ -540,12 +553,70 @@ class Trainer:
         self.extension = st.get("extension")
         self.tile_err = dict(st.get("tile_err") or {})
         self.tile_stats = dict(st.get("tile_stats") or {"steps": 0, "tiles": 0, "rendered": 0})
+        self.lr_mult = float(st.get("lr_mult", 1.0))
+        self.backoffs = list(st.get("backoffs") or [])
+        self.good_t = st.get("good_t")
+        self.reset_step = int(st.get("reset_step", 0))
         if self.extension and self.extension.get("extended"):
             self.max_seconds = float(self.extension["until"])
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
             _ckpt_save(self.out_dir / "model" / CKPT, self.state())
+
+    # -- divergence
+    def _best_psnr(self) -> float | None:
+        """The best held-out PSNR of the curve since the last opacity reset, the one just measured excluded."""
+        vals = [p["psnr"] for p in self.curve[:-1] if p["psnr"] is not None and p["step"] >= self.reset_step]
+        return max(vals) if vals else None
+
+    def _diverged(self, psnr_now: float | None) -> bool:
+        if self.cfg.backoff_db <= 0 or psnr_now is None:
+            return False
+        best = self._best_psnr()
+        return not math.isfinite(psnr_now) or (best is not None and psnr_now < best - self.cfg.backoff_db)
+
+    def _keep_good(self, psnr_now: float | None) -> None:
+        """At an evaluation that is the run's best so far, save the state as the one divergence returns to,
+        unless the saved one is under checkpoint_seconds of training old."""
+        if self.cfg.backoff_db <= 0 or psnr_now is None:
+            return
+        best = self._best_psnr()
+        if (best is None or psnr_now >= best) and (
+                self.good_t is None or self.elapsed - self.good_t >= self.cfg.checkpoint_seconds):
+            self.good_t = self.elapsed
+            with self.timer("checkpoint"):
+                _ckpt_save(self.out_dir / "model" / GOOD, self.state())
+
+    def back_off(self, why: str, psnr_now: float | None = None) -> None:
+        """Return to the last good state (good.pt, else a fresh start) with every learning rate halved, keeping
+        the clock and the decisions about it (time extension, resolution switch, validation rejoin, refinement
+        window); or fail TRAINING_DIVERGED after backoff_max returns. The curve becomes the restored state's:
+        the points measured since are kept in the record."""
+        cfg = self.cfg
+        record = {"t": round(self.elapsed, 3), "step": self.step, "why": why,
+                  "psnr": None if psnr_now is None else round(psnr_now, 3),
+                  "best_psnr": None if self._best_psnr() is None else round(self._best_psnr(), 3)}
+        if cfg.backoff_db <= 0 or len(self.backoffs) >= cfg.backoff_max:
+            raise PipelineError("TRAINING_DIVERGED", f"training diverged ({why}) at step {self.step}"
+                                + (f", after {len(self.backoffs)} return(s) with lower learning rates"
+                                   if self.backoffs else ""),
+                                details={"step": self.step, "backoffs": self.backoffs + [record]})
+        keep = {k: getattr(self, k) for k in ("elapsed", "cpu_seconds", "extension", "res_switch", "rejoined",
+                                                "refine", "max_seconds", "resumed_from")}
+        curve, mult, backoffs = list(self.curve), self.lr_mult * 0.5, list(self.backoffs)
+        good = self.out_dir / "model" / GOOD
+        if good.exists():
+            self.load(torch.load(good, weights_only=False))
+        else:
+            self.fresh()
+        restored_step = self.step
+        for k, v in keep.items():
+            setattr(self, k, v)
+        record.update(to_step=restored_step, to_t=self.good_t if good.exists() else 0.0, lr_mult=mult,
+                      dropped=[p for p in curve if p["step"] > restored_step])
+        self.lr_mult, self.backoffs = mult, backoffs + [record]
+        self.good_t = self.elapsed  # what was saved is now this state: the next good one is a later best
 
     # -- densification
     @torch.no_grad()
@@ -609,6 +680,7 @@ class Trainer:
     def reset_opacity(self) -> None:
         p = self.params["opacities"]
         p.copy_(torch.minimum(p, torch.full_like(p, math.log(0.01 / 0.99))))
+        self.reset_step = self.step
         self.opt.m["opacities"].zero_()
         self.opt.v["opacities"].zero_()
 
@@ -724,6 +796,11 @@ class Trainer:
             if self.elapsed >= next_eval and self._at_eval_phase(f):
                 psnr_now = self.eval_subset()
                 next_eval += eval_every
+                if self._diverged(psnr_now):
+                    self.back_off("held-out PSNR fell", psnr_now)
+                    psnr_now = self.curve[-1]["psnr"] if self.curve else None
+                    continue  # the rules read the restored curve from the next evaluation on
+                self._keep_good(psnr_now)
                 if cfg.growth == "while_improving":
                     self._gate_growth(f)
                 if cfg.early_full_res:
@@ -735,7 +812,11 @@ class Trainer:
                     break
             t_step = time.perf_counter()
             c_step = time.process_time()
-            self.train_step(f)
+            try:
+                self.train_step(f)
+            except _NonFinite as e:
+                self.back_off(str(e))
+                continue
             steps_here += 1
             f_after = self.frac()
             if (cfg.densify_every and self.step >= cfg.densify_from_step and self.step % cfg.densify_every == 0
@@ -757,6 +838,7 @@ class Trainer:
                              elapsed=round(self.elapsed, 2))
         self.stopped = stopped
         self.steps_here = steps_here
+        (self.out_dir / "model" / GOOD).unlink(missing_ok=True)  # only training returns to it
         if not self.growth["stopped"]:
             self.growth.update(stopped="schedule", n=self.n)
         psnr_now = self.eval_subset() if (not self.curve or self.curve[-1]["step"] != self.step) else psnr_now
@@ -1128,8 +1210,7 @@ class Trainer:
             if cfg.scale_reg > 0:
                 loss = loss + cfg.scale_reg * torch.exp(p["scales"]).mean()
         if not torch.isfinite(loss):
-            raise PipelineError("TRAINING_DIVERGED", f"loss is {loss.item()} at step {self.step}",
-                                details={"step": self.step})
+            raise _NonFinite(f"loss {loss.item()}")
         with tm("backward"):
             loss.backward()
         st = info["stats"]
@@ -1249,6 +1330,7 @@ class Trainer:
             "init": self.init, "val_views": self.val_views, "val_rejoined": self.rejoined,
             "res_switch": self.res_switch, "extension": self.extension, "tile_sampling": self._tile_summary(),
             "growth": self.growth, "compaction": self.compaction, "sh_pruning": self.sh_pruning,
+            "lr_backoff": {"returns": self.backoffs, "lr_mult": self.lr_mult} if self.backoffs else None,
             "pose_refine": {"mode": cfg.pose_refine, "refined": self.poses is not None,
                             "reproj_px": self.pose_reproj_px,
                             **(self.poses.summary(self.extent) if self.poses is not None else {})},
