@@ -236,8 +236,9 @@ PRESETS: dict[str, GaussiansConfig] = {
     # views in 81 s more and took 0.63× balanced's time. Growth stops early where two rounds together gain
     # under 0.2 dB on the validation views at the resolution trained, and training stops at a plateau; the SH
     # bands are kept only on the gaussians holding the smallest share of the view-dependent energy (80, 90, 95,
-    # 98 or 99 %: at twice 3DGS's learning rates lego's 98 % cost 0.07 dB, and all its bands made 34.5 MB) that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes
-    # the bands kept. Once every rule that reads the validation views has decided, they join training (0.85):
+    # 98 or 99 %: at twice 3DGS's learning rates lego's 98 % cost 0.07 dB, and all its bands made 34.5 MB)
+    # that loses < 0.05 dB on the validation views, decided at 0.8 of the run so that the rest tunes the bands
+    # kept. Once every rule that reads the validation views has decided, they join training (0.85):
     # held out, they took the nearest training view of 14 of lego's 200 test views ~6° further away, and
     # quality (trained on all 100) led auto by 1.5 dB on those against 0.8 on the rest (session 24's runs).
     # No tile sampling (tile_keep): at 0.6 lego made 13 % more steps in its 888 s and lost 0.4 dB on the
