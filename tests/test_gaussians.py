@@ -1054,7 +1054,6 @@ def test_learning_rates_anneal_only_inside_a_refinement_window(tmp_path, dataset
 
 
 def test_divergence_returns_to_the_last_best_state_with_halved_learning_rates(tmp_path, datasets):
-    from worker.errors import PipelineError
     from worker.gaussians.trainer import GOOD, Trainer
 
     scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
@@ -1139,17 +1138,34 @@ def test_compaction_drops_what_the_views_do_not_see_and_keeps_what_they_need(tmp
     assert tr.compaction["kept"] == 1.0 and tr.n == n2 and tr.compaction["cost_db"] == 0.0
 
 
-def test_nan_loss_raises_training_diverged(tmp_path, datasets, ext):
-    from worker.gaussians.trainer import Trainer
+def test_a_nan_loss_returns_to_the_last_good_state_and_fails_only_when_it_persists(tmp_path, datasets, ext,
+                                                                                     monkeypatch):
+    from worker.gaussians import trainer as tmod
 
     scene = _tiny_lego(datasets, n_train=3, n_test=1)
-    tr = Trainer(scene, tmp_path, make_config("preview", FAST), StageContext(out_dir=tmp_path))
-    tr.fresh()
-    with torch.no_grad():
-        tr.params["sh0"][:] = float("nan")
+    real = tmod.l1_ssim_loss
+    calls = {"n": 0}
+
+    def once(pred, gt, w, backend):  # the 30th step's loss is NaN
+        calls["n"] += 1
+        out = real(pred, gt, w, backend)
+        return out * float("nan") if calls["n"] == 30 else out
+
+    monkeypatch.setattr(tmod, "l1_ssim_loss", once)
+    m = tmod.train(scene, tmp_path / "once", "preview", {**FAST, "max_steps": 60},
+                   StageContext(out_dir=tmp_path / "once"))
+    (ret,) = m["lr_backoff"]["returns"]
+    assert "nan" in ret["why"] and ret["step"] == 29 and ret["to_step"] == 0  # good.pt: the first evaluation's
+    assert m["lr_backoff"]["lr_mult"] == 0.5 and m["steps"] == 60 and m["stopped_because"] == "max_steps"
+    assert np.isfinite(m["psnr"]) and m["psnr"] > m["curve"][0]["psnr"]
+    assert not (tmp_path / "once" / "model" / "good.pt").exists()  # training is over: nothing returns to it
+    # a loss that stays NaN: backoff_max returns, then a failure with a code and what was tried
+    monkeypatch.setattr(tmod, "l1_ssim_loss", lambda pred, gt, w, backend: real(pred, gt, w, backend) * float("nan"))
     with pytest.raises(PipelineError) as e:
-        tr.train_step(0.0)
+        tmod.train(scene, tmp_path / "always", "preview", {**FAST, "max_steps": 60},
+                   StageContext(out_dir=tmp_path / "always"))
     assert e.value.code == "TRAINING_DIVERGED"
+    assert [r["lr_mult"] for r in e.value.details["backoffs"][:3]] == [0.5, 0.25, 0.125]
 
 
 def test_all_pruned_raises_model_collapsed(tmp_path, datasets, ext):
