@@ -143,10 +143,8 @@ class GaussiansConfig:
     # optimisation
     ssim_weight: float = 0.2
     ssim_from_frac: float = 0.0
-    # learning rates: twice 3DGS's (tuned for its 30k steps; these budgets make 5-16k). Lego `auto` cut to 300 s
-    # scored 32.72 dB with 3DGS's, 33.37 with 1.5× them and 33.76 with 2× (3× diverged in its first minute:
-    # 25 -> 18 dB); lr_means alone 2× gained a third of it (session 27, docs/benchmarks/suites)
-    lr_means: float = 3.2e-4  # × scene extent, decays ×0.01 over the budget
+    # learning rates: 3DGS's (`auto` doubles them: LR2 below)
+    lr_means: float = 1.6e-4  # × scene extent, decays ×0.01 over the budget
     # in a refinement window, from lr_anneal_from (the schedule's fraction) every other learning rate decays
     # geometrically to lr_anneal_to × its own by the window's end (1.0 = constant): the last steps then average
     # over the views instead of fitting the last few seen (view-dependent colour follows them most)
@@ -159,11 +157,11 @@ class GaussiansConfig:
     # Lego `auto` at 3× these rates fell from 25.4 to 17.6 dB between its second and fourth evaluations
     backoff_db: float = 3.0
     backoff_max: int = 3
-    lr_scales: float = 1e-2
-    lr_quats: float = 2e-3
-    lr_opacities: float = 0.1
-    lr_sh0: float = 5e-3
-    lr_shN: float = 5e-3 / 20
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacities: float = 5e-2
+    lr_sh0: float = 2.5e-3
+    lr_shN: float = 2.5e-3 / 20
     # densification (budgeted growth)
     densify_every: int = 100
     densify_from_step: int = 100
@@ -205,6 +203,13 @@ class GaussiansConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+
+# Twice 3DGS's learning rates (tuned for its 30k steps; a CPU budget makes 5-16k). Lego `auto` cut to 300 s
+# scored 32.72 dB with 3DGS's, 33.37 with 1.5× them and 33.76 with 2×; 3× diverged in its first minute (held-out
+# PSNR 25 -> 18 dB), and so did quality at 2× (23.3 dB at 90 s, 17.0 at 270 s: 400k gaussians grown fast), so
+# only `auto`, whose count grows under its PSNR rule to at most 150k, uses them (session 27)
+LR2 = {"lr_means": 3.2e-4, "lr_scales": 1e-2, "lr_quats": 2e-3, "lr_opacities": 0.1, "lr_sh0": 5e-3,
+       "lr_shN": 5e-3 / 20}
 
 PRESETS: dict[str, GaussiansConfig] = {
     # ~1.5 min: flat-ish colour, L1 only, mostly at quarter and half resolution
@@ -252,7 +257,7 @@ PRESETS: dict[str, GaussiansConfig] = {
         sh_prune_db=0.05, sh_sparse_shares=(0.8, 0.9, 0.95, 0.98, 0.99), sh_prune_at=0.8,
         early_stop=True, plateau_db=0.05, plateau_patience=4, eval_points=16, init_random=10_000,
         res_schedule=((0.0, 0.25), (0.05, 0.5), (0.7, 1.0)), densify_every=100, densify_from_step=50,
-        densify_until_frac=0.5, ssim_weight=0.2, ssim_from_frac=0.5, checkpoint_seconds=120.0),
+        densify_until_frac=0.5, ssim_weight=0.2, ssim_from_frac=0.5, checkpoint_seconds=120.0, **LR2),
 }
 
 OPTIONS: list[dict[str, Any]] = [
