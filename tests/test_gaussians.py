@@ -1053,6 +1053,25 @@ def test_learning_rates_anneal_only_inside_a_refinement_window(tmp_path, dataset
     assert tr._lrs(1.0)["means"] == tr.lr_means(1.0)  # the positions follow their own decay
 
 
+def test_a_resumed_run_loads_the_furthest_trained_of_its_saved_states(tmp_path, datasets):
+    from worker.gaussians.trainer import CKPT, GOOD, Trainer, _ckpt_save
+
+    scene = _tiny_lego(datasets, n_train=3, n_test=2, factor=0.25)
+    cfg = make_config("balanced", FAST)
+    tr = Trainer(scene, tmp_path, cfg, StageContext(out_dir=tmp_path))
+    tr.fresh()
+    assert tr._saved_state() is None  # nothing on disk: a fresh start
+    (tmp_path / "model").mkdir(exist_ok=True)
+    tr.step = 40
+    _ckpt_save(tmp_path / "model" / CKPT, tr.state())
+    tr.step = 70  # a best evaluation after the last periodic checkpoint, then the job died
+    _ckpt_save(tmp_path / "model" / GOOD, tr.state())
+    assert tr._saved_state()["step"] == 70
+    tr.step = 90
+    _ckpt_save(tmp_path / "model" / CKPT, tr.state())
+    assert tr._saved_state()["step"] == 90
+
+
 def test_divergence_returns_to_the_last_best_state_with_halved_learning_rates(tmp_path, datasets):
     from worker.gaussians.trainer import GOOD, Trainer
 

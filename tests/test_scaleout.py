@@ -98,10 +98,10 @@ def test_worker_killed_mid_training_resumes_on_another_worker(tmp_path, pg_url, 
             "method": "gaussians", "preset": "preview", "options": {**FAST, "max_seconds": 30}}).json()
         ckpt = srv.data_dir / "jobs" / job["id"] / "model"
         deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and not any(ckpt.glob("*.pt")):
+        while time.monotonic() < deadline and not (ckpt / "ckpt.pt").exists():
             time.sleep(0.3)
         j = c.get(f"/api/v1/jobs/{job['id']}").json()
-        assert j["state"] == "running" and any(ckpt.glob("*.pt")), j
+        assert j["state"] == "running" and (ckpt / "ckpt.pt").exists(), j
         time.sleep(1)
         kill_holder(workers, j)  # mid-training
         final = wait_job(lambda p: c.get(p), job["id"], timeout=600)

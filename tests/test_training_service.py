@@ -100,9 +100,9 @@ def test_serve_killed_mid_training_resumes_from_checkpoint(tmp_path, datasets):
                 "method": "gaussians", "preset": "preview", "options": {**FAST, "max_seconds": 30}}).json()
             ckpt = data / "jobs" / job["id"] / "model"
             deadline = time.monotonic() + 300
-            while time.monotonic() < deadline and not any(ckpt.glob("*")):
+            while time.monotonic() < deadline and not (ckpt / "ckpt.pt").exists():
                 time.sleep(0.5)
-            assert any(ckpt.glob("*")), c.get(f"/api/v1/jobs/{job['id']}").json()
+            assert (ckpt / "ckpt.pt").exists(), c.get(f"/api/v1/jobs/{job['id']}").json()
             time.sleep(1)
         os.killpg(srv.proc.pid, signal.SIGKILL)  # server, embedded worker and job process, all at once
         srv.proc.wait()

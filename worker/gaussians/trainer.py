@@ -760,11 +760,18 @@ class Trainer:
         finally:
             torch.set_num_threads(prev_threads)
 
+    def _saved_state(self) -> dict[str, Any] | None:
+        """The furthest-trained state on disk: the periodic checkpoint, or the last best evaluation's (good.pt),
+        which can be the newer of the two where a job dies between checkpoints."""
+        states = [torch.load(p, weights_only=False) for p in (self.out_dir / "model" / n for n in (CKPT, GOOD))
+                  if p.exists()]
+        return max(states, key=lambda st: st["step"], default=None)
+
     def _run(self) -> dict[str, Any]:
         cfg, ctx = self.cfg, self.ctx
-        ckpt = self.out_dir / "model" / CKPT
-        if ctx.resume and ckpt.exists():
-            self.load(torch.load(ckpt, weights_only=False))
+        saved = self._saved_state() if ctx.resume else None
+        if saved is not None:
+            self.load(saved)
         else:
             self.fresh()
         with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)
