@@ -153,11 +153,10 @@ class _NativeRaster(torch.autograd.Function):
         from worker.gaussians import _ext
 
         ext = _ext.load()
-        image, final_t, last, offsets, ids, times = ext.rasterize_forward(
+        image, final_t, last, offsets, ids, times, masks, records = ext.rasterize_forward(
             means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), depths.detach(), extents,
             background.detach(), width, height)
-        ctx.save_for_backward(means2d, conics, colors, opacities, extents, background, offsets, ids, final_t,
-                              last)
+        ctx.save_for_backward(records, background, offsets, ids, masks, final_t, last)
         ctx.size = (width, height)
         ctx.stats = stats
         if stats is not None:
@@ -169,12 +168,11 @@ class _NativeRaster(torch.autograd.Function):
     def backward(ctx, grad_image):
         from worker.gaussians import _ext
 
-        means2d, conics, colors, opacities, extents, background, offsets, ids, final_t, last = ctx.saved_tensors
+        records, background, offsets, ids, masks, final_t, last = ctx.saved_tensors
         w, h = ctx.size
         t0 = time.perf_counter()
         g_m, g_c, g_col, g_o, g_bg = _ext.load().rasterize_backward(
-            means2d.detach(), conics.detach(), colors.detach(), opacities.detach(), extents, background.detach(),
-            offsets, ids, final_t, last, grad_image, w, h)
+            records, background.detach(), offsets, ids, masks, final_t, last, grad_image, w, h)
         if ctx.stats is not None:
             ctx.stats["raster_bwd_s"] = time.perf_counter() - t0
         return g_m, g_c, g_col, g_o, g_bg, None, None, None, None, None
@@ -195,11 +193,11 @@ class _FusedRender(torch.autograd.Function):
             means.detach(), quats.detach(), scales.detach(), opacities.detach(), sh0.detach(), shN.detach(),
             sh_degree, *cam_args)
         t1 = time.perf_counter()
-        image, final_t, last, offsets, ids, times = ext.rasterize_forward(
+        image, final_t, last, offsets, ids, times, masks, records = ext.rasterize_forward(
             m2, conics, colors, opac, depths, extents, background.detach(), cam.width, cam.height,
             _EMPTY_MASK if tile_mask is None else tile_mask)
-        ctx.save_for_backward(means, quats, scales, opacities, sh0, shN, background, m2, conics, colors, opac,
-                              extents, offsets, ids, final_t, last)
+        ctx.save_for_backward(means, quats, scales, opacities, sh0, shN, background, colors, opac, extents,
+                              offsets, ids, masks, records, final_t, last)
         ctx.cam_args = cam_args
         ctx.sh_degree = sh_degree
         ctx.stats = stats
@@ -214,14 +212,13 @@ class _FusedRender(torch.autograd.Function):
         from worker.gaussians import _ext
 
         ext = _ext.load()
-        (means, quats, scales, opacities, sh0, shN, background, m2, conics, colors, opac, extents, offsets, ids,
-         final_t, last) = ctx.saved_tensors
+        (means, quats, scales, opacities, sh0, shN, background, colors, opac, extents, offsets, ids, masks,
+         records, final_t, last) = ctx.saved_tensors
         cam_args = ctx.cam_args
         w, h = cam_args[5], cam_args[6]
         t0 = time.perf_counter()
         g_m, g_c, g_col, g_o, g_bg = ext.rasterize_backward(
-            m2, conics, colors, opac, extents, background.detach(), offsets, ids, final_t, last,
-            grad_image.contiguous(), w, h)
+            records, background.detach(), offsets, ids, masks, final_t, last, grad_image.contiguous(), w, h)
         t1 = time.perf_counter()
         gP, gQ, gS, gO, gS0, gSN = ext.project_backward(
             means.detach(), quats.detach(), scales.detach(), opacities.detach(), sh0.detach(), shN.detach(),

@@ -95,7 +95,11 @@ def main() -> None:
              for i, (*_, w, h) in enumerate(inputs)]
     def raster(mod, item, i):
         m2, cn, col, op, dep, ext, w, h = item
-        img, ft, last, off, ids, _ = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
+        out = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
+        img, ft, last, off, ids = out[:5]
+        if len(out) > 6:  # since session 29 the forward hands the backward its span masks and records
+            masks, records = out[6], out[7]
+            return img, lambda: mod.rasterize_backward(records, bg, off, ids, masks, ft, last, grads[i], w, h)
         return img, lambda: mod.rasterize_backward(m2, cn, col, op, ext, bg, off, ids, ft, last, grads[i], w, h)
 
     def project(mod, args, i):

@@ -237,9 +237,8 @@ static inline uint32_t span_mask(const Rec& q, int x0, int y0) {
   return spread16(in0) | spread16(in1) << 1;
 }
 
-static std::vector<Rec> pack_records(const float* m, const float* ext, const float* cn, const float* op,
-                                     const float* col, int64_t n) {
-  std::vector<Rec> rec(static_cast<size_t>(n));
+static void pack_records(Rec* rec, const float* m, const float* ext, const float* cn, const float* op,
+                         const float* col, int64_t n) {
 #pragma omp parallel for schedule(static) num_threads(threads())
   for (int64_t i = 0; i < n; ++i) {
     Rec& q = rec[i];
@@ -248,13 +247,15 @@ static std::vector<Rec> pack_records(const float* m, const float* ext, const flo
     q.r = col[3 * i]; q.g = col[3 * i + 1]; q.bb = col[3 * i + 2];
     q.k2 = 2.f * std::log(std::max(255.f * q.o, 1.f)) * 1.001f + 1e-4f;
   }
-  return rec;
 }
 
 // Returns image [H,W,3], final_T [H,W], last [H,W] (index into ids of the last contributor, or start-1),
-// tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]). tile_mask: empty (every
-// tile), or uint8 [tiles_y * tiles_x] where 0 leaves a tile unrendered (its pixels the background, T = 1, no
-// pairs), so that the backward pass skips it too.
+// tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]), and for the backward
+// pass: each pair's span mask (int32 [M]; 0 past where its tile's pixels all stopped) and the gaussians' records
+// (float32 [N,16]). The backward reads them instead of recomputing them: the span masks' square roots and the
+// records' gather were 16 % and 6 % of its time on lego (session 29, docs/benchmarks/kernels). tile_mask: empty
+// (every tile), or uint8 [tiles_y * tiles_x] where 0 leaves a tile unrendered (its pixels the background, T = 1,
+// no pairs), so that the backward pass skips it too.
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
                                              torch::Tensor opacities, torch::Tensor depths, torch::Tensor extents,
                                              torch::Tensor background, int64_t width, int64_t height,
@@ -278,15 +279,19 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto image = torch::empty({H, W, 3}, torch::kFloat32);
   auto final_t = torch::empty({H, W}, torch::kFloat32);
   auto last = torch::empty({H, W}, torch::kInt32);
-  const std::vector<Rec> rec = pack_records(means2d.data_ptr<float>(), extents.data_ptr<float>(),
-                                            conics.data_ptr<float>(), opacities.data_ptr<float>(),
-                                            colors.data_ptr<float>(), means2d.size(0));
+  auto records = torch::empty({means2d.size(0), static_cast<int64_t>(sizeof(Rec) / sizeof(float))}, torch::kFloat32);
+  Rec* rec = reinterpret_cast<Rec*>(records.data_ptr<float>());
+  TORCH_CHECK(reinterpret_cast<uintptr_t>(rec) % alignof(Rec) == 0, "records: unaligned allocation");
+  pack_records(rec, means2d.data_ptr<float>(), extents.data_ptr<float>(), conics.data_ptr<float>(),
+               opacities.data_ptr<float>(), colors.data_ptr<float>(), means2d.size(0));
   const float* bg = background.data_ptr<float>();
   const int32_t* off = bins.offsets.data_ptr<int32_t>();
   const int32_t* ids = bins.ids.data_ptr<int32_t>();
   float* img = image.data_ptr<float>();
   float* ft = final_t.data_ptr<float>();
   int32_t* lst = last.data_ptr<int32_t>();
+  auto masks = torch::empty({bins.ids.numel()}, torch::kInt32);
+  uint32_t* mk = reinterpret_cast<uint32_t*>(masks.data_ptr<int32_t>());
   const int ntiles = bins.tiles_x * bins.tiles_y;
   const int tiles_x = bins.tiles_x;
 
@@ -309,10 +314,13 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
       if (any(ACT[v])) live |= 1u << v;
     }
     const int s = off[tile], e = off[tile + 1];
-    for (int k = s; k < e && live; ++k) {
+    int k = s;
+    for (; k < e && live; ++k) {
       if (k + PF < e) __builtin_prefetch(&rec[ids[k + PF]]);
       const Rec& q = rec[ids[k]];
-      uint32_t todo = span_mask(q, x0, y0) & live;
+      const uint32_t span = span_mask(q, x0, y0);
+      mk[k] = span;
+      uint32_t todo = span & live;
       if (!todo) continue;
       const float mx = q.mx, my = q.my;
       const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb;
@@ -337,6 +345,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
         if (any(term) && !any(ACT[v])) live &= ~(1u << v);
       } while (todo);
     }
+    std::fill(mk + k, mk + e, 0u);  // pairs behind every pixel's last contributor: the backward never reaches them
     for (int v = 0; v < NV; ++v) {
       const int y = y0 + v / 2;
       if (y >= H) continue;
@@ -355,22 +364,24 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
   auto times = torch::empty({2}, torch::kFloat64);
   times.data_ptr<double>()[0] = t1 - t0;
   times.data_ptr<double>()[1] = omp_get_wtime() - t1;
-  return {image, final_t, last, bins.offsets, bins.ids, times};
+  return {image, final_t, last, bins.offsets, bins.ids, times, masks, records};
 }
 
 // Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3]. (AbsGS's per-pixel
 // |dL/dmean2d| sum was computed here too and never used: growth ranked by it lost on fox (session 14), and
 // dropping it took 5-14 % off this pass.)
-std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
-                                              torch::Tensor opacities, torch::Tensor extents,
-                                              torch::Tensor background, torch::Tensor offsets, torch::Tensor ids,
-                                              torch::Tensor final_t, torch::Tensor last, torch::Tensor grad_image,
-                                              int64_t width, int64_t height) {
-  means2d = means2d.contiguous(); conics = conics.contiguous(); colors = colors.contiguous();
-  opacities = opacities.contiguous(); background = background.contiguous(); extents = extents.contiguous();
+std::vector<torch::Tensor> rasterize_backward(torch::Tensor records, torch::Tensor background, torch::Tensor offsets,
+                                              torch::Tensor ids, torch::Tensor masks, torch::Tensor final_t,
+                                              torch::Tensor last, torch::Tensor grad_image, int64_t width,
+                                              int64_t height) {
+  TORCH_CHECK(records.is_contiguous() && records.dtype() == torch::kFloat32 &&
+                  records.size(1) == static_cast<int64_t>(sizeof(Rec) / sizeof(float)),
+              "records: the forward pass's expected");
+  TORCH_CHECK(masks.numel() == ids.numel(), "masks: the forward pass's expected (one a pair)");
+  background = background.contiguous();
   grad_image = grad_image.contiguous().to(torch::kFloat32);
   const int W = static_cast<int>(width), H = static_cast<int>(height);
-  const int64_t n = means2d.size(0);
+  const int64_t n = records.size(0);
   const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
   const int ntiles = tiles_x * tiles_y;
   constexpr int NG = 9;  // mx, my, a, b, c, o, r, g, b
@@ -384,9 +395,8 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
   float* const buf = caller_buf.data();
   std::vector<double> gbg(static_cast<size_t>(nthreads) * 3, 0.0);
 
-  const std::vector<Rec> rec = pack_records(means2d.data_ptr<float>(), extents.data_ptr<float>(),
-                                            conics.data_ptr<float>(), opacities.data_ptr<float>(),
-                                            colors.data_ptr<float>(), n);
+  const Rec* rec = reinterpret_cast<const Rec*>(records.data_ptr<float>());
+  const uint32_t* mk = reinterpret_cast<const uint32_t*>(masks.data_ptr<int32_t>());
   const float* bg = background.data_ptr<float>();
   const int32_t* off = offsets.data_ptr<int32_t>();
   const int32_t* idp = ids.data_ptr<int32_t>();
@@ -448,7 +458,7 @@ std::vector<torch::Tensor> rasterize_backward(torch::Tensor means2d, torch::Tens
         uint32_t todo = mask_bits(kv <= VL[0]) | mask_bits(kv <= VL[1]) << 8 | mask_bits(kv <= VL[2]) << 16 |
                         mask_bits(kv <= VL[3]) << 24;
         if (!todo) continue;
-        todo &= span_mask(q, x0, y0);
+        todo &= mk[k];
         if (!todo) continue;
         const float mx = q.mx, my = q.my;
         const float a = q.a, b = q.b, c = q.c, o = q.o, r = q.r, gg = q.g, bb = q.bb;
