@@ -112,10 +112,21 @@ def test_loss_parity(ext, size):
     assert _rel(out["cpu"][1], out["torch"][1]) < RTOL
 
 
-def test_binning_lists_each_tile_front_to_back_ties_by_index(ext):
-    """The radix depth sort gives what a sort by (depth, index) gives, negative and tied depths included."""
+@pytest.mark.parametrize("n", [3000, 40000])
+def test_binning_lists_each_tile_front_to_back_ties_by_index(ext, n):
+    """The radix depth sort gives what a sort by (depth, index) gives, negative and tied depths included; 40k
+    gaussians on two threads take the chunked paths (the visibility pass's chunks and the sort's)."""
+    threads = ext.num_threads()
+    ext.set_num_threads(2)
+    try:
+        _check_binning(ext, n)
+    finally:
+        ext.set_num_threads(threads)
+
+
+def _check_binning(ext, n):
     g = torch.Generator().manual_seed(5)
-    n, W, H = 3000, 80, 48
+    W, H = 80, 48
     m2 = torch.rand(n, 2, generator=g) * torch.tensor([W, H])
     depth = torch.randn(n, generator=g) * 3
     depth[::5] = 1.25  # ties

@@ -41,27 +41,44 @@ static inline uint32_t float_key(float x) {
 
 // ids in ascending key order, ties in their input order: a stable LSD radix sort, 11 bits a pass, passes where
 // every key shares the digit skipped. Given ids in ascending order it equals std::sort by (key, id); binning
-// with it took 4.3 ms a step instead of 7.9 on 84k gaussians (docs/benchmarks/kernels).
+// with it took 4.3 ms a step instead of 7.9 on 84k gaussians (docs/benchmarks/kernels). Each pass counts and
+// scatters in parallel over contiguous chunks, chunk c's keys of a digit placed after those of chunks < c, which
+// keeps it stable.
 std::vector<int32_t> sort_by_key(std::vector<uint32_t>& key, std::vector<int32_t>& ids) {
   constexpr int BITS = 11, RADIX = 1 << BITS;
   const size_t n = key.size();
+  const int nc = static_cast<int>(std::max<size_t>(1, std::min<size_t>(threads(), n / 16384)));
   std::vector<uint32_t> key2(n);
   std::vector<int32_t> ids2(n);
-  std::vector<uint32_t> hist(RADIX);
+  std::vector<uint32_t> hist(static_cast<size_t>(nc) * RADIX);
   for (int shift = 0; shift < 32; shift += BITS) {
-    std::fill(hist.begin(), hist.end(), 0u);
-    for (size_t i = 0; i < n; ++i) hist[(key[i] >> shift) & (RADIX - 1)]++;
-    if (n == 0 || hist[(key[0] >> shift) & (RADIX - 1)] == n) continue;  // one digit: nothing moves
-    uint32_t sum = 0;
-    for (int b = 0; b < RADIX; ++b) {
-      const uint32_t c = hist[b];
-      hist[b] = sum;
-      sum += c;
+#pragma omp parallel for schedule(static, 1) num_threads(nc)
+    for (int c = 0; c < nc; ++c) {
+      uint32_t* h = hist.data() + static_cast<size_t>(c) * RADIX;
+      std::fill(h, h + RADIX, 0u);
+      for (size_t i = n * c / nc, hi = n * (c + 1) / nc; i < hi; ++i) h[(key[i] >> shift) & (RADIX - 1)]++;
     }
-    for (size_t i = 0; i < n; ++i) {
-      const uint32_t dst = hist[(key[i] >> shift) & (RADIX - 1)]++;
-      key2[dst] = key[i];
-      ids2[dst] = ids[i];
+    if (n == 0) break;
+    const uint32_t d0 = (key[0] >> shift) & (RADIX - 1);
+    uint32_t same = 0;
+    for (int c = 0; c < nc; ++c) same += hist[static_cast<size_t>(c) * RADIX + d0];
+    if (same == n) continue;  // one digit: nothing moves
+    uint32_t sum = 0;
+    for (int b = 0; b < RADIX; ++b)
+      for (int c = 0; c < nc; ++c) {
+        uint32_t& h = hist[static_cast<size_t>(c) * RADIX + b];
+        const uint32_t cnt = h;
+        h = sum;
+        sum += cnt;
+      }
+#pragma omp parallel for schedule(static, 1) num_threads(nc)
+    for (int c = 0; c < nc; ++c) {
+      uint32_t* h = hist.data() + static_cast<size_t>(c) * RADIX;
+      for (size_t i = n * c / nc, hi = n * (c + 1) / nc; i < hi; ++i) {
+        const uint32_t dst = h[(key[i] >> shift) & (RADIX - 1)]++;
+        key2[dst] = key[i];
+        ids2[dst] = ids[i];
+      }
     }
     key.swap(key2);
     ids.swap(ids2);
@@ -85,26 +102,48 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
   const float* d = depths.data_ptr<float>();
   const float* e = extents.data_ptr<float>();
 
-  // visible gaussians and their tile rectangles
+  // visible gaussians and their tile rectangles, found in parallel over chunks of the input and compacted in
+  // input order (the sort's ties keep it)
   std::vector<int32_t> rect(4 * n);
-  std::vector<int32_t> vis;
-  std::vector<uint32_t> key;
-  vis.reserve(n);
-  key.reserve(n);
-  for (int64_t i = 0; i < n; ++i) {
-    const float ex = e[2 * i], ey = e[2 * i + 1];
-    if (!(ex > 0.f && ey > 0.f)) continue;
-    const float mx = m[2 * i], my = m[2 * i + 1];
-    int x0 = static_cast<int>(std::floor((mx - ex) / TILE)), x1 = static_cast<int>(std::floor((mx + ex) / TILE));
-    int y0 = static_cast<int>(std::floor((my - ey) / TILE)), y1 = static_cast<int>(std::floor((my + ey) / TILE));
-    x0 = std::max(x0, 0); y0 = std::max(y0, 0); x1 = std::min(x1, tx - 1); y1 = std::min(y1, ty - 1);
-    if (x0 > x1 || y0 > y1) continue;
-    rect[4 * i] = x0; rect[4 * i + 1] = y0; rect[4 * i + 2] = x1; rect[4 * i + 3] = y1;
-    vis.push_back(static_cast<int32_t>(i));
-    key.push_back(float_key(d[i]));
+  std::vector<uint8_t> on(n);
+  const int nin = std::max(1, std::min<int>(8 * threads(), static_cast<int>(n / 4096) + 1));
+  std::vector<int64_t> nvis(nin + 1, 0);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
+  for (int c = 0; c < nin; ++c) {
+    int64_t cnt = 0;
+    for (int64_t i = n * c / nin, hi = n * (c + 1) / nin; i < hi; ++i) {
+      const float ex = e[2 * i], ey = e[2 * i + 1];
+      on[i] = 0;
+      if (!(ex > 0.f && ey > 0.f)) continue;
+      const float mx = m[2 * i], my = m[2 * i + 1];
+      int x0 = static_cast<int>(std::floor((mx - ex) / TILE)), x1 = static_cast<int>(std::floor((mx + ex) / TILE));
+      int y0 = static_cast<int>(std::floor((my - ey) / TILE)), y1 = static_cast<int>(std::floor((my + ey) / TILE));
+      x0 = std::max(x0, 0); y0 = std::max(y0, 0); x1 = std::min(x1, tx - 1); y1 = std::min(y1, ty - 1);
+      if (x0 > x1 || y0 > y1) continue;
+      rect[4 * i] = x0; rect[4 * i + 1] = y0; rect[4 * i + 2] = x1; rect[4 * i + 3] = y1;
+      on[i] = 1;
+      ++cnt;
+    }
+    nvis[c + 1] = cnt;
+  }
+  for (int c = 0; c < nin; ++c) nvis[c + 1] += nvis[c];
+  std::vector<int32_t> vis(nvis[nin]);
+  std::vector<uint32_t> key(nvis[nin]);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads())
+  for (int c = 0; c < nin; ++c) {
+    int64_t j = nvis[c];
+    for (int64_t i = n * c / nin, hi = n * (c + 1) / nin; i < hi; ++i)
+      if (on[i]) {
+        vis[j] = static_cast<int32_t>(i);
+        key[j++] = float_key(d[i]);
+      }
   }
   const std::vector<int32_t> order = sort_by_key(key, vis);
   const int64_t nv = static_cast<int64_t>(order.size());
+  // the rectangles in depth order: both passes below read them in sequence, not at the gaussians' addresses
+  std::vector<int32_t> srect(4 * nv);
+#pragma omp parallel for schedule(static) num_threads(threads())
+  for (int64_t k = 0; k < nv; ++k) std::memcpy(&srect[4 * k], &rect[4 * order[k]], 4 * sizeof(int32_t));
 
   // counting sort into tiles, in depth order, parallel over chunks of the depth-sorted list (more chunks than
   // threads, dynamically scheduled, so a descheduled thread on a shared machine does not stall the rest)
@@ -115,7 +154,7 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     const int64_t lo = nv * t / nchunks, hi = nv * (t + 1) / nchunks;
     int32_t* c = counts.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
-      const int32_t* r = rect.data() + 4 * order[k];
+      const int32_t* r = srect.data() + 4 * k;
       for (int y = r[1]; y <= r[3]; ++y)
         for (int x = r[0]; x <= r[2]; ++x)
           if (!tile_on || tile_on[y * tx + x]) c[y * tx + x]++;
@@ -142,7 +181,7 @@ Bins bin_gaussians(const torch::Tensor& means2d, const torch::Tensor& depths, co
     int32_t* s = start.data() + static_cast<size_t>(t) * ntiles;
     for (int64_t k = lo; k < hi; ++k) {
       const int32_t g = order[k];
-      const int32_t* r = rect.data() + 4 * g;
+      const int32_t* r = srect.data() + 4 * k;
       for (int y = r[1]; y <= r[3]; ++y)
         for (int x = r[0]; x <= r[2]; ++x)
           if (!tile_on || tile_on[y * tx + x]) idp[s[y * tx + x]++] = g;
