@@ -381,7 +381,8 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
         T[v] = contrib ? next_t : T[v];
         LK[v] = contrib ? kf : LK[v];
         ACT[v] = ACT[v] & ~term;
-        if (any(term) && !any(ACT[v])) live &= ~(1u << v);
+        // a vector's bit clears without a branch on the pixel maths (3-7 % of this pass, session 29)
+        live &= ~(static_cast<uint32_t>(mask_bits(ACT[v]) == 0) << v);
       } while (todo);
     }
     std::fill(mk + k, mk + e, 0u);  // pairs behind every pixel's last contributor: the backward never reaches them
