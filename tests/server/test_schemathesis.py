@@ -7,7 +7,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
-SPEC = Path(__file__).resolve().parent.parent / "api-spec" / "openapi.yaml"
+SPEC = Path(__file__).resolve().parents[2] / "api-spec" / "openapi.yaml"
 LABELS = sorted(r.ok().label for r in schemathesis.openapi.from_path(SPEC).get_all_operations())
 SKIP = {"GET /api/v1/jobs/{job_id}/events"}  # a stream: exercised by the SSE tests instead
 

@@ -88,7 +88,7 @@ def test_killed_worker_is_replaced_on_postgres_and_redis(tmp_path, pg_url, redis
 @pytest.mark.slow
 @pytest.mark.scaleout
 def test_worker_killed_mid_training_resumes_on_another_worker(tmp_path, pg_url, redis_url, datasets):
-    from tests.test_training_service import FAST, N_IMAGES, lego_scene
+    from tests.server.test_training_service import FAST, N_IMAGES, lego_scene
 
     # the gpu pool runs on CPU workers in a CPU-only deployment
     with scaleout(tmp_path, pg_url, redis_url, ("gpu", "all")) as (srv, workers), \

@@ -158,7 +158,7 @@ def test_unrelated_set_mixed_in_low_registration(tmp_path):
 
 @pytest.mark.slow
 def test_video_uses_sequential_matching(tmp_path):
-    from tests.test_ingest import write_fox_video
+    from tests.ingest.test_ingest import write_fox_video
 
     v = tmp_path / "fox.mp4"
     write_fox_video(v, n=30)

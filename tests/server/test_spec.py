@@ -5,7 +5,7 @@ from pathlib import Path
 import yaml
 from openapi_spec_validator import validate
 
-SPEC = Path(__file__).resolve().parent.parent / "api-spec" / "openapi.yaml"
+SPEC = Path(__file__).resolve().parents[2] / "api-spec" / "openapi.yaml"
 
 
 def load_spec() -> dict:

@@ -34,7 +34,7 @@ def _tiny_scene(datasets: Path, n_train: int = 12, n_test: int = 2, scale: float
 def trained(tmp_path_factory):
     import worker.nerf as nerf
 
-    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[3] / "shared" / "datasets"))
     scene = _tiny_scene(d)
     out = tmp_path_factory.mktemp("nerf")
     ctx = StageContext(out_dir=out, threads=2, resume=False)
@@ -194,7 +194,7 @@ def test_exact_resume(tmp_path):
     import worker.nerf as nerf
     from worker.nerf.trainer import CKPT
 
-    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+    d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[3] / "shared" / "datasets"))
     scene = _tiny_scene(d, n_train=4, n_test=1, scale=0.125)
     opts = {**TINY, "max_steps": 24, "occupancy_update_every": 4, "export_onnx": False, "export_mesh": False}
     a = tmp_path / "a"
