@@ -14,6 +14,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from worker.options import flat
+
 COLUMNS = ["suite", "dataset", "method", "preset", "condition", "seed", "status", "error_code", "train_seconds",
            "psnr", "ssim", "peak_rss_bytes", "model_bytes", "primitives", "stopped_because", "wall_seconds", "fallback"]
 
@@ -180,7 +182,7 @@ def request_config(method: str, preset: str, options: dict | None, seed: int) ->
         return None
     if opts.get("seed") is None and hasattr(cfg, "seed") and seed:
         cfg = dataclasses.replace(cfg, seed=int(seed))
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+    return json.loads(json.dumps(flat(cfg)))
 
 
 # Fields added with a default that is *not* the old behaviour: a run made before the field existed ran with
@@ -191,10 +193,9 @@ _BEFORE_FIELD: dict[str, dict[str, Any]] = {"gaussians": {"init_points": "random
 def _same_config(have: dict, want: dict, method: str) -> bool:
     """A field added to the config since the run was made counts as the same when its value now is what
     runs did before it existed (the field's default, unless _BEFORE_FIELD says otherwise)."""
-    import dataclasses
 
     _, config_class = _config_api(method)
-    before = {**json.loads(json.dumps(dataclasses.asdict(config_class()))), **_BEFORE_FIELD.get(method, {})}
+    before = {**json.loads(json.dumps(flat(config_class()))), **_BEFORE_FIELD.get(method, {})}
     return all(have[k] == v if k in have else v == before.get(k) for k, v in want.items())
 
 
