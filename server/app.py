@@ -48,13 +48,11 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.add_exception_handler(RequestValidationError, problems.on_validation)
     app.add_exception_handler(Exception, problems.on_unhandled)
 
-    from server.routes import jobs, ops, scenes, stream
+    from server.routes import artifacts, jobs, ops, scenes, stream, uploads
 
     app.include_router(ops.root)
-    app.include_router(ops.router, prefix=API)
-    app.include_router(scenes.router, prefix=API)
-    app.include_router(jobs.router, prefix=API)
-    app.include_router(stream.router, prefix=API)
+    for module in (ops, scenes, uploads, jobs, artifacts, stream):
+        app.include_router(module.router, prefix=API)
     _mount_web(app)
     return app
 

@@ -1,28 +1,61 @@
-"""Shared request helpers: state access, ownership checks (another owner's ids answer 404)."""
+"""Typed dependencies for the routes (`def route(user: CurrentUser, session: SessionDep)`).
+
+The cheap ones are async so that FastAPI calls them on the event loop: a sync dependency costs a threadpool
+hop, and the polled routes (a job's status, its artifacts) are kept free of those.
+"""
 
 from __future__ import annotations
 
-from fastapi import Request
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Query
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
-from server.auth import Principal
-from server.problems import Problem
-from worker.store import Job, Scene
-
-
-def state(request: Request):
-    return request.app.state.pf
+from server.app import AppState
+from server.auth import Principal, authenticate, require_operator
+from server.services.common import Page
+from worker.settings import Settings
 
 
-def owned_scene(s: Session, p: Principal, scene_id: str) -> Scene:
-    scene = s.get(Scene, scene_id)
-    if scene is None or (scene.owner_id != p.owner_id and not p.operator):
-        raise Problem(404, f"No scene {scene_id}.", "NOT_FOUND", "List your scenes with GET /api/v1/scenes.")
-    return scene
+async def get_state(conn: HTTPConnection) -> AppState:
+    return conn.app.state.pf
 
 
-def owned_job(s: Session, p: Principal, job_id: str) -> Job:
-    job = s.get(Job, job_id)
-    if job is None or (job.owner_id != p.owner_id and not p.operator):
-        raise Problem(404, f"No job {job_id}.", "NOT_FOUND", "List your jobs with GET /api/v1/jobs.")
-    return job
+StateDep = Annotated[AppState, Depends(get_state)]
+
+
+async def get_settings(st: StateDep) -> Settings:
+    return st.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_session(st: StateDep) -> Iterator[Session]:
+    """One transaction around the route function: committed before the response is sent, rolled back if
+    the route raises. For routes whose work is one transaction; the others open their own sessions."""
+    with st.db.session() as s:
+        yield s
+
+
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+
+CurrentUser = Annotated[Principal, Depends(authenticate)]
+
+
+async def get_operator(user: CurrentUser) -> Principal:
+    require_operator(user)
+    return user
+
+
+OperatorUser = Annotated[Principal, Depends(get_operator)]
+
+
+async def get_page(limit: Annotated[int, Query(ge=1, le=500)] = 100,
+                   offset: Annotated[int, Query(ge=0, le=1_000_000_000)] = 0) -> Page:
+    return Page(limit, offset)
+
+
+PageDep = Annotated[Page, Depends(get_page)]

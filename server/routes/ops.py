@@ -2,96 +2,38 @@
 
 from __future__ import annotations
 
-import platform
 from typing import Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse
-from prometheus_client import CollectorRegistry, Gauge, generate_latest
-from sqlalchemy import func, select, text
 
-from server.auth import Principal, authenticate, require_operator
-from server.deps import state
+from server import schemas
+from server.deps import CurrentUser, OperatorUser, SessionDep, SettingsDep, StateDep
 from server.problems import Problem
-from worker.runtime import queue
-from worker.store import Job, WorkerRow, utcnow
-from worker.store.db import aware
+from server.services import ops
 
 root = APIRouter(tags=["operations"])
 router = APIRouter(tags=["operations"], responses={429: {}})  # 429: failed-auth rate limit
 
-VERSION = "0.1.0"
+
+@root.get("/healthz", operation_id="healthz")
+def healthz() -> schemas.Health:
+    return schemas.Health(status="ok")
 
 
-@root.get("/healthz")
-def healthz():
-    return {"status": "ok"}
+@root.get("/readyz", operation_id="readyz", responses={503: {}})
+def readyz(st: StateDep) -> schemas.Health:
+    return ops.readiness(st)
 
 
-@root.get("/readyz", responses={503: {}})
-def readyz(request: Request):
-    st = state(request)
-    checks: dict[str, str] = {}
-    try:
-        with st.db.session() as s:
-            s.execute(text("SELECT 1"))
-        checks["database"] = "ok"
-    except Exception as e:
-        checks["database"] = f"error: {e}"
-    try:
-        queue.depth(st.settings.queue, "cpu")
-        checks["queue"] = "ok"
-    except Exception as e:
-        checks["queue"] = f"error: {e}"
-    if any(v != "ok" for v in checks.values()):
-        raise Problem(503, f"Not ready: {checks}", "NOT_READY", checks=checks)
-    return {"status": "ok", "checks": checks}
+@root.get("/metrics", operation_id="metrics", response_class=PlainTextResponse)
+def metrics(st: StateDep) -> PlainTextResponse:
+    return PlainTextResponse(ops.metrics_text(st), media_type="text/plain; version=0.0.4")
 
 
-@root.get("/metrics")
-def metrics(request: Request):
-    st = state(request)
-    reg = CollectorRegistry()
-    g_jobs = Gauge("photofield_jobs", "Jobs by state", ["state"], registry=reg)
-    g_queue = Gauge("photofield_queue_depth", "Messages waiting per pool", ["pool"], registry=reg)
-    g_workers = Gauge("photofield_workers", "Workers seen in the last minute", registry=reg)
-    with st.db.session() as s:
-        for state_, n in s.execute(select(Job.state, func.count(Job.id)).group_by(Job.state)):
-            g_jobs.labels(state_).set(n)
-        g_workers.set(_live_workers(s))
-    for pool in queue.POOLS:
-        try:
-            g_queue.labels(pool).set(queue.depth(st.settings.queue, pool))
-        except Exception:
-            pass
-    return PlainTextResponse(generate_latest(reg).decode(), media_type="text/plain; version=0.0.4")
-
-
-def _live_workers(s) -> int:
-    rows = s.scalars(select(WorkerRow).where(WorkerRow.state != "stopped")).all()
-    now = utcnow()
-    return sum(1 for r in rows if (now - aware(r.heartbeat_at)).total_seconds() < 60)
-
-
-@router.get("/info", responses={401: {}})
-def info(request: Request, p: Principal = Depends(authenticate)):
-    st = state(request)
-    import pycolmap
-    import torch
-
-    devices = ["cpu"] + [f"cuda:{i}" for i in range(torch.cuda.device_count())]
-    with st.db.session() as s:
-        workers = _live_workers(s)
-    lim = st.settings.limits
-    return {
-        "version": VERSION, "owner": {"id": p.owner_id, "name": p.name, "role": p.role}, "devices": devices,
-        "queue_backend": "redis" if st.settings.queue.startswith("redis") else "sqlite",
-        "database": st.db.kind, "methods": ["sfm", "gaussians", "nerf"],
-        "versions": {"photofield": VERSION, "python": platform.python_version(), "torch": torch.__version__,
-                     "pycolmap": pycolmap.__version__},
-        "capacity": {"workers": workers, "free_disk_bytes": st.storage.free_bytes()},
-        "limits": lim.model_dump(),
-    }
+@router.get("/info", operation_id="getInfo", responses={401: {}})
+def info(st: StateDep, p: CurrentUser) -> schemas.Info:
+    return ops.info(st, p)
 
 
 SFM_OPTIONS: list[dict[str, Any]] = [
@@ -151,8 +93,8 @@ def validate_options(method: str, options: dict[str, Any]) -> dict[str, Any]:
     return clean
 
 
-@router.get("/options", responses={401: {}})
-def options(p: Principal = Depends(authenticate)):
+@router.get("/options", operation_id="getOptions", response_model=schemas.Options, responses={401: {}})
+def options(p: CurrentUser):
     from server.presets import typical_costs
 
     out = []
@@ -168,26 +110,11 @@ def options(p: Principal = Depends(authenticate)):
     return {"methods": out}
 
 
-@router.get("/workers", responses={401: {}, 403: {}})
-def workers(request: Request, p: Principal = Depends(authenticate)):
-    require_operator(p)
-    st = state(request)
-    now = utcnow()
-    with st.db.session() as s:
-        rows = s.scalars(select(WorkerRow).order_by(WorkerRow.started_at.desc()).limit(200)).all()
-        return {"items": [{"id": r.id, "pool": r.pool, "host": r.host, "pid": r.pid, "device": r.device,
-                           "state": r.state, "current_job": r.current_job,
-                           "heartbeat_age_seconds": (now - aware(r.heartbeat_at)).total_seconds()} for r in rows]}
+@router.get("/workers", operation_id="listWorkers", responses={401: {}, 403: {}})
+def workers(session: SessionDep, _: OperatorUser) -> schemas.WorkerList:
+    return ops.list_workers(session)
 
 
-@router.get("/queue", responses={401: {}, 403: {}})
-def queue_depth(request: Request, p: Principal = Depends(authenticate)):
-    require_operator(p)
-    st = state(request)
-    pools = {}
-    with st.db.session() as s:
-        for pool in queue.POOLS:
-            queued = s.scalar(select(func.count(Job.id)).where(Job.pool == pool, Job.state == "queued"))
-            running = s.scalar(select(func.count(Job.id)).where(Job.pool == pool, Job.state == "running"))
-            pools[pool] = {"queued": queued, "running": running, "messages": queue.depth(st.settings.queue, pool)}
-    return {"backend": "redis" if st.settings.queue.startswith("redis") else "sqlite", "pools": pools}
+@router.get("/queue", operation_id="getQueue", responses={401: {}, 403: {}})
+def queue_depth(session: SessionDep, settings: SettingsDep, _: OperatorUser) -> schemas.Queue:
+    return ops.queue_status(session, settings)

@@ -1,0 +1,254 @@
+"""The API's bodies: one model per component schema of api-spec/openapi.yaml, under the same name.
+
+The routes declare these as their response models, so the OpenAPI document FastAPI generates says what the
+contract says (tests/server/test_spec.py compares the two). A property the contract lists but does not require
+is typed `... | MISSING`: absent from the JSON when the server has no value for it, never null unless the
+contract allows null. Response objects are open, as the contract's are: keys the engine adds (to a warning,
+an option) pass through. Times are the stored ISO-8601 strings, not re-formatted.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import MISSING, BaseModel, ConfigDict, Field
+from typing_extensions import TypeAliasType
+
+DateTime = Annotated[str, Field(json_schema_extra={"format": "date-time"})]
+Number = int | float  # an int stays an int in the JSON (a float field would turn 1600 into 1600.0)
+JobState = TypeAliasType("JobState", Literal["queued", "running", "succeeded", "failed", "canceled"])
+Method = Literal["sfm", "gaussians", "nerf"]
+
+
+class Body(BaseModel):
+    """A response body (or a part of one)."""
+
+    model_config = ConfigDict(extra="allow")
+
+
+# ------------------------------------------------------------------------------------------------ requests
+
+class SceneCreate(BaseModel):
+    name: str = Field(default="", max_length=200)
+
+
+class UploadCreate(BaseModel):
+    name: str = Field(max_length=255, min_length=1)
+    size: int = Field(ge=1)
+    part_size: int = Field(default=8 * 1024**2, ge=65536, le=64 * 1024**2)
+
+
+class JobCreate(BaseModel):
+    method: Method
+    preset: str = "balanced"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------- errors
+
+class Problem(Body):
+    """RFC 9457 problem document (server/problems.py writes it)."""
+
+    type: str
+    title: str
+    status: int
+    detail: str | MISSING = MISSING
+    code: str
+    hint: str | MISSING = MISSING
+    errors: list[dict[str, Any]] | MISSING = MISSING
+
+
+class Warning(Body):  # noqa: A001 - the contract's name
+    code: str
+    message: str
+    hint: str | MISSING = MISSING
+    severity: str | MISSING = MISSING
+    details: dict[str, Any] | MISSING = MISSING
+
+
+# --------------------------------------------------------------------------------------------- operations
+
+class Health(Body):
+    status: str
+    checks: dict[str, str] | MISSING = MISSING
+
+
+class InfoOwner(Body):
+    id: str | MISSING = MISSING
+    name: str | MISSING = MISSING
+    role: str | MISSING = MISSING
+
+
+class Info(Body):
+    version: str
+    owner: InfoOwner
+    devices: list[str]
+    queue_backend: str
+    database: str
+    methods: list[str] | MISSING = MISSING
+    versions: dict[str, str] | MISSING = MISSING
+    capacity: dict[str, Any] | MISSING = MISSING
+    limits: dict[str, Any] | MISSING = MISSING
+
+
+class Option(Body):
+    name: str
+    type: Literal["int", "float", "string", "bool", "choice"]
+    default: Any | MISSING = MISSING
+    min: Number | None | MISSING = MISSING
+    max: Number | None | MISSING = MISSING
+    choices: list[str] | None | MISSING = MISSING
+    help: str | MISSING = MISSING
+
+
+class PresetInfo(Body):
+    name: str | MISSING = MISSING
+    help: str | MISSING = MISSING
+    typical: dict[str, Any] | MISSING = MISSING
+
+
+class MethodOptions(Body):
+    method: str
+    presets: list[PresetInfo]
+    options: list[Option]
+
+
+class Options(Body):
+    methods: list[MethodOptions]
+
+
+class Worker(Body):
+    id: str
+    pool: str
+    host: str | MISSING = MISSING
+    pid: int | MISSING = MISSING
+    device: str | MISSING = MISSING
+    state: str
+    current_job: str | None | MISSING = MISSING
+    heartbeat_age_seconds: float
+
+
+class WorkerList(Body):
+    items: list[Worker]
+
+
+class QueuePool(Body):
+    queued: int | MISSING = MISSING
+    running: int | MISSING = MISSING
+    messages: int | MISSING = MISSING
+
+
+class Queue(Body):
+    backend: str | MISSING = MISSING
+    pools: dict[str, QueuePool]
+
+
+# ------------------------------------------------------------------------------------------ scenes, uploads
+
+class Scene(Body):
+    id: str
+    name: str
+    created_at: DateTime
+    n_images: int
+    bytes: int
+
+
+class Image(Body):
+    id: str
+    name: str
+    sha256: str
+    width: int
+    height: int
+    bytes: int
+    format: str | MISSING = MISSING
+
+
+class SceneDetail(Scene):
+    images: list[Image]
+    warnings: list[Warning] | MISSING = MISSING
+
+
+class SceneList(Body):
+    items: list[Scene]
+    total: int
+
+
+class FileResult(Body):
+    name: str
+    accepted: bool
+    code: str | None | MISSING = MISSING
+    reason: str | None | MISSING = MISSING
+    image: Image | None | MISSING = MISSING
+
+
+class UploadResult(Body):
+    files: list[FileResult]
+    accepted: int
+    rejected: int
+    warnings: list[Warning]
+
+
+class PosesResult(Body):
+    frames: int
+    matched: int
+    unmatched: list[str]
+    images_without_pose: list[str]
+
+
+class UploadSession(Body):
+    id: str
+    scene_id: str
+    name: str
+    size: int
+    part_size: int
+    parts_total: int | MISSING = MISSING
+    parts_received: list[int]
+    bytes_received: int | MISSING = MISSING
+    complete: bool
+
+
+# ------------------------------------------------------------------------------------------ jobs, artifacts
+
+class JobError(Body):
+    code: str
+    message: str
+    hint: str | MISSING = MISSING
+    details: dict[str, Any] | MISSING = MISSING
+
+
+class Job(Body):
+    id: str
+    scene_id: str
+    method: str
+    preset: str
+    options: dict[str, Any] | MISSING = MISSING
+    state: JobState
+    stage: str | None | MISSING = MISSING
+    progress: float = Field(ge=0, le=1)
+    eta_seconds: float | None | MISSING = MISSING
+    attempts: int
+    cancel_requested: bool | MISSING = MISSING
+    worker_id: str | None | MISSING = MISSING
+    created_at: DateTime
+    started_at: DateTime | None | MISSING = MISSING
+    finished_at: DateTime | None | MISSING = MISSING
+    metrics: dict[str, Any] | MISSING = MISSING
+    warnings: list[Warning] | MISSING = MISSING
+    error: JobError | None | MISSING = MISSING
+
+
+class JobList(Body):
+    items: list[Job]
+    total: int
+
+
+class Artifact(Body):
+    name: str
+    bytes: int
+    media_type: str
+    kind: str | MISSING = Field(default=MISSING,
+                                description="model | splat | mesh | onnx | cameras | points | report | render")
+
+
+class ArtifactList(Body):
+    items: list[Artifact]

@@ -1,0 +1,160 @@
+"""Jobs: create (queued on the pool of its method), list, read, cancel, retry, delete; their events as
+server-sent events and their log as text."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server import schemas
+from server.app import AppState
+from server.auth import Principal
+from server.problems import Problem
+from server.services.common import Page, ensure_job, ensure_scene, owned_job, owned_scene, paged, visible
+from worker.runtime import jobs as jobstate
+from worker.runtime import queue
+from worker.store import Image, Job, JobEvent, utcnow
+
+PRESETS = ("preview", "balanced", "quality", "auto")
+ACTIVE = ("queued", "running")
+OptionsValidator = Callable[[str, dict[str, Any]], dict[str, Any]]
+
+
+def _iso(d) -> str | None:
+    return d.isoformat() if d else None
+
+
+def job_out(job: Job) -> schemas.Job:
+    return schemas.Job(
+        id=job.id, scene_id=job.scene_id, method=job.method, preset=job.preset, options=job.options or {},
+        state=job.state, stage=job.stage, progress=float(min(1.0, max(0.0, job.progress or 0.0))),
+        eta_seconds=job.eta_seconds, attempts=job.attempts, cancel_requested=bool(job.cancel_requested),
+        worker_id=job.worker_id, created_at=_iso(job.created_at), started_at=_iso(job.started_at),
+        finished_at=_iso(job.finished_at), metrics=job.metrics or {}, warnings=job.warnings or [], error=job.error)
+
+
+def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreate,
+               validate_options: OptionsValidator) -> schemas.Job:
+    """Queues a job on the scene: 404 for another owner's scene, 422 for an unknown preset or invalid options
+    (checked by `validate_options`), 409 for a scene without images, 429 past the owner's concurrent jobs."""
+    ensure_scene(st.db, p, scene_id)
+    if body.preset not in PRESETS:
+        raise Problem(422, f"Unknown preset {body.preset!r}; one of {', '.join(PRESETS)}.", "VALIDATION_ERROR")
+    options = validate_options(body.method, body.options)
+    with st.db.session() as s:
+        owned_scene(s, p, scene_id)
+        n_images = s.scalar(select(func.count(Image.id)).where(Image.scene_id == scene_id))
+        if n_images == 0:
+            raise Problem(409, "The scene has no images yet.", "TOO_FEW_IMAGES", "Upload images first.")
+        active = s.scalar(select(func.count(Job.id)).where(Job.owner_id == p.owner_id, Job.state.in_(ACTIVE)))
+        if active >= st.settings.limits.owner_max_concurrent_jobs:
+            raise Problem(429, f"You have {active} jobs queued or running (the limit).", "RATE_LIMITED",
+                          "Wait for a job to finish or cancel one.")
+        job = Job(scene_id=scene_id, owner_id=p.owner_id, method=body.method, preset=body.preset, options=options,
+                  pool=queue.pool_for(body.method), state="queued", created_at=utcnow(), metrics={}, warnings=[])
+        s.add(job)
+        s.flush()
+        jobstate.add_event(s, job.id, "state", {"state": "queued"})
+        out = job_out(job)
+    queue.enqueue(st.settings.queue, job.pool, job.id)  # after the commit: a worker may claim it at once
+    return out
+
+
+def list_jobs(s: Session, p: Principal, scene_id: str | None, state: str | None, page: Page) -> schemas.JobList:
+    q = visible(select(Job), Job, p)
+    if scene_id:
+        q = q.where(Job.scene_id == scene_id)
+    if state:
+        q = q.where(Job.state == state)
+    rows, total = paged(s, q, Job.created_at.desc(), page)
+    return schemas.JobList(items=[job_out(j) for j in rows], total=total)
+
+
+def get_job(st: AppState, p: Principal, job_id: str) -> schemas.Job:
+    return job_out(ensure_job(st.db, p, job_id))
+
+
+def delete_job(st: AppState, p: Principal, job_id: str) -> None:
+    with st.db.session() as s:
+        job = owned_job(s, p, job_id)
+        if job.state in ACTIVE:
+            raise Problem(409, f"The job is {job.state}; cancel it first.", "CONFLICT")
+        s.delete(job)
+    st.storage.remove_tree(st.storage.job_dir(job_id))
+    st.renderers.pop(job_id, None)
+
+
+def _transition(st: AppState, p: Principal, job_id: str, change: Callable[[], Any]) -> schemas.Job:
+    ensure_job(st.db, p, job_id)
+    try:
+        change()
+    except jobstate.TransitionError as e:
+        raise Problem(409, str(e), "CONFLICT") from e
+    return get_job(st, p, job_id)
+
+
+def cancel_job(st: AppState, p: Principal, job_id: str) -> schemas.Job:
+    """Asks the job to stop (cooperatively, then SIGTERM, then SIGKILL); 409 when it has finished."""
+    return _transition(st, p, job_id, lambda: jobstate.request_cancel(st.db, job_id))
+
+
+def retry_job(st: AppState, p: Principal, job_id: str) -> schemas.Job:
+    """Re-queues a failed or canceled job (it resumes from its last checkpoint); 409 otherwise."""
+    def requeue() -> None:
+        job = jobstate.retry(st.db, job_id)
+        queue.enqueue(st.settings.queue, job.pool, job.id)
+
+    return _transition(st, p, job_id, requeue)
+
+
+def job_log(st: AppState, p: Principal, job_id: str) -> str:
+    """The job's events (but progress) as lines, then the tail of its process output."""
+    with st.db.session() as s:
+        owned_job(s, p, job_id)
+        events = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id)).all()
+        lines = [f"{e.ts.isoformat()} {e.kind} {json.dumps(e.data, default=str)}" for e in events
+                 if e.kind != "progress"]
+    path = st.storage.job_dir(job_id) / "log.txt"
+    text = "\n".join(lines) + "\n"
+    if path.exists():
+        text += "\n--- process output ---\n" + path.read_text(errors="replace")[-200_000:]
+    return text
+
+
+def _events_after(st: AppState, job_id: str, after: int) -> tuple[list[JobEvent], schemas.Job | None, bool]:
+    """Up to 500 events after `after`, the job when there were any, and whether the job is finished."""
+    with st.db.session() as s:
+        rows = s.scalars(select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.id > after)
+                         .order_by(JobEvent.id).limit(500)).all()
+        job = s.get(Job, job_id)
+        snapshot = job_out(job) if (rows and job) else None
+        return list(rows), snapshot, job is None or job.state in jobstate.TERMINAL
+
+
+async def event_stream(st: AppState, job_id: str, after: int,
+                       disconnected: Callable[[], Awaitable[bool]]) -> AsyncIterator[str]:
+    """Server-sent events: each stored event after `after` (with its id, to resume from), then the job; `end`
+    once the job is finished and every event was sent. Polls twice a second; a comment every 15 idle seconds
+    keeps proxies from closing the stream."""
+    yield "retry: 2000\n\n"
+    idle = 0.0
+    while not await disconnected():
+        rows, snapshot, terminal = _events_after(st, job_id, after)
+        for ev in rows:
+            after = ev.id
+            yield f"id: {ev.id}\nevent: {ev.kind}\ndata: {json.dumps(ev.data, default=str)}\n\n"
+        if snapshot is not None:
+            yield f"event: job\ndata: {snapshot.model_dump_json()}\n\n"
+        if terminal and not rows:
+            yield "event: end\ndata: {}\n\n"
+            return
+        idle = 0.0 if rows else idle + 0.5
+        if idle >= 15:
+            yield ": keep-alive\n\n"
+            idle = 0.0
+        await asyncio.sleep(0.5)
