@@ -632,4 +632,4 @@ components:
       required: [pools]
       properties:
         backend: {type: string}
-        pools: {type: object, additionalProperties: {type: object, properties: {queued: {type: integer}, running: {type: integer}}}}
+        pools: {type: object, additionalProperties: {type: object, properties: {queued: {type: integer}, running: {type: integer}, messages: {type: integer, description: "messages waiting in the queue backend"}}}}
