@@ -31,3 +31,10 @@ system-deps:
 
 lint: setup
 	$(UV) run --frozen ruff check .
+
+# redraw the committed suites' CSV, JSON, tables and charts from their runs (trains nothing), then README's table
+bench-charts: setup
+	$(UV) run --frozen photofield bench speed-accuracy --out docs/benchmarks/suites --charts
+	$(UV) run --frozen photofield bench size --out docs/benchmarks/suites --charts
+	$(UV) run --frozen photofield bench stability --out docs/benchmarks/stability --charts
+	$(UV) run --frozen python scripts/measured_table.py --write README.md

@@ -97,7 +97,7 @@ def main() -> None:
         m2, cn, col, op, dep, ext, w, h = item
         out = mod.rasterize_forward(m2, cn, col, op, dep, ext, bg, w, h)
         img, ft, last, off, ids = out[:5]
-        if len(out) > 6:  # since session 29 the forward hands the backward its span masks and records
+        if len(out) > 6:  # since 38caebb the forward hands the backward its span masks and records
             masks, records = out[6], out[7]
             return img, lambda: mod.rasterize_backward(records, bg, off, ids, masks, ft, last, grads[i], w, h)
         return img, lambda: mod.rasterize_backward(m2, cn, col, op, ext, bg, off, ids, ft, last, grads[i], w, h)
