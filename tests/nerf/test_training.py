@@ -55,8 +55,44 @@ def test_method_surface():
     with pytest.raises(ValueError):
         nerf.make_config("balanced", {"log2_hashmap_size": 99})
     cfg = nerf.make_config("balanced", {"max_seconds": "30", "export_mesh": "false"})
-    assert cfg.max_seconds == 30.0 and cfg.export_mesh is False
-    assert nerf.PRESETS["preview"].max_seconds <= 120 and nerf.PRESETS["balanced"].max_seconds <= 600
+    assert cfg.budget.max_seconds == 30.0 and cfg.export.export_mesh is False
+    assert nerf.PRESETS["preview"].budget.max_seconds <= 120 and nerf.PRESETS["balanced"].budget.max_seconds <= 600
+
+
+def test_options_are_the_config_fields_a_job_may_set():
+    """Options address the grouped config's leaf fields by name; the pipeline's own options (max_size,
+    device, ...) pass through untouched, a choice outside its Literal is refused."""
+    import worker.nerf as nerf
+
+    cfg = nerf.make_config("quality", {"lr": "0.02", "eval_from": "test", "max_size": 800, "device": "cpu",
+                                       "preset": "other", "occupancy_samples": 1000})
+    assert cfg.optim.lr == 0.02 and cfg.eval.eval_from == "test" and cfg.sampling.occupancy_samples == 1000
+    assert cfg.preset == "quality" and cfg.budget.max_seconds == nerf.PRESETS["quality"].budget.max_seconds
+    with pytest.raises(ValueError):
+        nerf.make_config("balanced", {"eval_from": "val"})
+    with pytest.raises(ValueError):
+        nerf.make_config("balanced", {"hidden": "wide"})
+    by_name = {o["name"]: o for o in nerf.OPTIONS}
+    assert by_name["eval_every_seconds"] == {
+        "name": "eval_every_seconds", "type": "float", "default": 60.0, "min": 1, "max": 3600, "choices": None,
+        "help": "training seconds between held-out evaluations (PSNR curve)"}
+    assert "eval_from" not in by_name and "occupancy_samples" not in by_name  # settable, not offered
+
+
+def test_a_saved_config_is_read_grouped_or_flat():
+    """Checkpoints store dataclasses.asdict of the config; those written before it was grouped are flat."""
+    import dataclasses
+
+    import worker.nerf as nerf
+    from worker.nerf.config import config_from_dict
+
+    cfg = nerf.make_config("preview", {"hidden": 32, "seed": 5})
+    assert config_from_dict(dataclasses.asdict(cfg)) == cfg
+    old = {"preset": "preview", "seed": 5, "hidden": 32, "max_seconds": 100.0, "log2_hashmap_size": 17,
+           "extra": {"max_size": 800}}
+    back = config_from_dict(old)
+    assert back.field.hidden == 32 and back.seed == 5 and back.budget.max_seconds == 100.0
+    assert back.field.log2_hashmap_size == 17 and back.sampling == nerf.NerfConfig().sampling
 
 
 def test_auto_sizes_the_table_from_the_pixels_and_caps_under_half_of_quality(datasets):
@@ -65,11 +101,11 @@ def test_auto_sizes_the_table_from_the_pixels_and_caps_under_half_of_quality(dat
 
     lego = load_transforms(datasets / "nerf_synthetic_lego")  # 100 training views of 400×400
     cfg = nerf.make_config("auto", {}, lego)
-    assert cfg.log2_hashmap_size == 17 < nerf.PRESETS["balanced"].log2_hashmap_size
+    assert cfg.field.log2_hashmap_size == 17 < nerf.PRESETS["balanced"].field.log2_hashmap_size
     small = type(lego)(cameras=[c.scaled(0.25) for c in lego.train[:10]], to_input=lego.to_input)
-    assert nerf.make_config("auto", {}, small).log2_hashmap_size == 15
-    assert nerf.make_config("auto", {"log2_hashmap_size": 19}, lego).log2_hashmap_size == 19  # options win
-    assert 2 * nerf.PRESETS["auto"].max_seconds < nerf.PRESETS["quality"].max_seconds
+    assert nerf.make_config("auto", {}, small).field.log2_hashmap_size == 15
+    assert nerf.make_config("auto", {"log2_hashmap_size": 19}, lego).field.log2_hashmap_size == 19  # options win
+    assert 2 * nerf.PRESETS["auto"].budget.max_seconds < nerf.PRESETS["quality"].budget.max_seconds
 
 
 def test_short_train_improves_psnr(trained):
@@ -93,8 +129,8 @@ def test_onnx_contract(trained):
     import onnx
     import onnxruntime as ort
 
-    from worker.nerf.export import _onnx_module
-    from worker.nerf.trainer import load_model
+    from worker.nerf.export import onnx_module
+    from worker.nerf.model import load_model
 
     scene, out, m = trained
     path = out / "exports" / "field.onnx"
@@ -108,7 +144,7 @@ def test_onnx_contract(trained):
     assert chk["render_psnr_diff_db"] <= 0.05
     # dynamic N and parity against torch in the input frame
     tm, _ = load_model(out)
-    mod = _onnx_module(tm, scene)
+    mod = onnx_module(tm, scene)
     T = np.asarray(scene.to_input)
     for n in (1, 777):
         g = np.random.default_rng(n)
@@ -154,14 +190,15 @@ def test_heldout_subset_reads_the_same_pixels_of_the_full_render(trained):
     """The curve's PSNR comes from a fixed pixel subset of each held-out view: the same pixels on every call,
     rendered exactly as in the full view, so it is that view's PSNR estimated from fewer rays."""
     from worker.evaluate import psnr
-    from worker.nerf import trainer as tr
+    from worker.nerf.data import HeldOut
+    from worker.nerf.model import load_model
     from worker.scene import load_image
 
     scene, out, _ = trained
-    model, _ = tr.load_model(out)
+    model, _ = load_model(out)
     cams = scene.test[:2]
-    held = tr.HeldOut(cams, scene.background, 500, seed=3)
-    again = tr.HeldOut(cams, scene.background, 500, seed=3)
+    held = HeldOut(cams, scene.background, 500, seed=3)
+    again = HeldOut(cams, scene.background, 500, seed=3)
     full = [torch.from_numpy(model.render(c)).reshape(-1, 3) for c in cams]
     for pix, pix2, gt, img, c in zip(held.pix, again.pix, held.gt, full, cams, strict=True):
         assert pix is not None and len(pix) == 500 and len(set(pix.tolist())) == 500
@@ -171,7 +208,7 @@ def test_heldout_subset_reads_the_same_pixels_of_the_full_render(trained):
         assert torch.allclose(torch.from_numpy(model.render_pixels(c, pix)), img[pix], atol=1e-5)
     want = np.mean([psnr(img[p], g) for img, p, g in zip(full, held.pix, held.gt, strict=True)])
     assert held.psnr(model) == pytest.approx(want, abs=1e-3)
-    whole = tr.HeldOut(cams, scene.background, 0, seed=3)  # 0: every pixel
+    whole = HeldOut(cams, scene.background, 0, seed=3)  # 0: every pixel
     assert whole.pix == [None, None]
     assert whole.psnr(model) == pytest.approx(
         np.mean([psnr(img, torch.from_numpy(load_image(c, scene.background, (c.width, c.height))).reshape(-1, 3))
@@ -192,7 +229,7 @@ class _CancelAfter(StageContext):
 
 def test_exact_resume(tmp_path):
     import worker.nerf as nerf
-    from worker.nerf.trainer import CKPT
+    from worker.nerf.model import CKPT
 
     d = Path(os.environ.get("PHOTOFIELD_DATASETS", Path(__file__).resolve().parents[3] / "shared" / "datasets"))
     scene = _tiny_scene(d, n_train=4, n_test=1, scale=0.125)
@@ -215,26 +252,27 @@ def test_exact_resume(tmp_path):
 def test_auto_stops_on_validation_views_held_out_of_training(tmp_path, datasets, monkeypatch):
     """auto's early stop reads views held out of training, never the test views the final PSNR is on."""
     import worker.nerf as nerf
-    from worker.nerf import trainer as tr
+    from worker.nerf.data import HeldOut, RayData
     from worker.scene import hold_out_validation
 
     scene = _tiny_scene(datasets, n_train=24, n_test=2, scale=0.125)
-    assert nerf.PRESETS["auto"].eval_from == "train" and nerf.PRESETS["balanced"].eval_from == "test"
-    _, names = hold_out_validation(scene, nerf.PRESETS["auto"].eval_views)
+    auto = nerf.PRESETS["auto"]
+    assert auto.eval.eval_from == "train" and nerf.PRESETS["balanced"].eval.eval_from == "test"
+    _, names = hold_out_validation(scene, auto.eval.eval_views)
     assert len(names) == 3 and not set(names) & {c.name for c in scene.test}
     trained_on, evaluated_on = [], []
-    data_cls, heldout = tr._Data, tr._heldout_psnr
+    data_init, held_psnr = RayData.__init__, HeldOut.psnr
 
-    def data(cams, *a, **k):
+    def data(self, cams, *a, **k):
         trained_on.extend(c.name for c in cams)
-        return data_cls(cams, *a, **k)
+        data_init(self, cams, *a, **k)
 
-    def held(model, cams):
-        evaluated_on.append({c.name for c in cams})
-        return heldout(model, cams)
+    def held(self, model):
+        evaluated_on.append({c.name for c in self.cams})
+        return held_psnr(self, model)
 
-    monkeypatch.setattr(tr, "_Data", data)
-    monkeypatch.setattr(tr, "_heldout_psnr", held)
+    monkeypatch.setattr(RayData, "__init__", data)
+    monkeypatch.setattr(HeldOut, "psnr", held)
     opts = {**TINY, "max_steps": 60, "eval_every_seconds": 1, "export_onnx": False, "export_mesh": False}
     m = nerf.train(scene, tmp_path, "auto", opts, StageContext(out_dir=tmp_path, threads=2, resume=False))
     assert m["val_views"] == names

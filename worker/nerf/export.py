@@ -9,11 +9,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from worker.context import StageContext
+from worker.errors import PipelineError
+from worker.nerf.config import ExportConfig
 from worker.nerf.field import OnnxField
 from worker.scene import Scene
 
 
-def _onnx_module(model, scene: Scene) -> OnnxField:
+def onnx_module(model, scene: Scene) -> OnnxField:
+    """The field as exported: a CPU copy on the torch path, in the input frame."""
     import copy
 
     f = copy.deepcopy(model.field).cpu().eval()
@@ -26,7 +30,7 @@ def export_onnx(model, scene: Scene, path: Path, n_check: int = 100_000, render_
     import onnxruntime as ort
 
     t0 = time.perf_counter()
-    mod = _onnx_module(model, scene)
+    mod = onnx_module(model, scene)
     ex_p = torch.zeros(16, 3)
     ex_d = torch.nn.functional.normalize(torch.ones(16, 3), dim=1)
     torch.onnx.export(mod, (ex_p, ex_d), str(path), input_names=["positions", "directions"],
@@ -97,7 +101,8 @@ def _render_check(model, scene: Scene, sess) -> dict[str, Any]:
             "render_psnr_diff_db": abs(pa - pb), "render_ort_seconds": t_ort}
 
 
-def export_mesh(model, scene: Scene, exports: Path, cfg) -> dict[str, Any]:
+def export_mesh(model, scene: Scene, exports: Path, cfg: ExportConfig) -> dict[str, Any]:
+    """Marching cubes over the occupied part of the cube, coloured by the field, decimated to mesh_faces."""
     from worker.mesh import extract_mesh, save_mesh
 
     bound = model.bound
@@ -129,3 +134,22 @@ def export_mesh(model, scene: Scene, exports: Path, cfg) -> dict[str, Any]:
     if len(mesh.faces):
         stats["files"] = save_mesh(mesh, exports, formats)
     return stats
+
+
+def write_exports(model, scene: Scene, exports: Path, cfg: ExportConfig, ctx: StageContext) -> dict[str, Any]:
+    """The exports cfg asks for, under exports/: {"onnx_check": ..., "mesh": ...} for those written. A failure
+    other than a PipelineError is EXPORT_FAILED."""
+    exports.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {}
+    try:
+        if cfg.export_onnx:
+            ctx.progress(1.0, "exporting ONNX")
+            out["onnx_check"] = export_onnx(model, scene, exports / "field.onnx", render_check=cfg.onnx_render_check)
+        if cfg.export_mesh:
+            ctx.progress(1.0, "extracting mesh")
+            out["mesh"] = export_mesh(model, scene, exports, cfg)
+    except PipelineError:
+        raise
+    except Exception as e:
+        raise PipelineError("EXPORT_FAILED", f"export failed: {e!r}") from e
+    return out
