@@ -14,12 +14,13 @@ import traceback
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from worker.context import StageContext, write_json
 from worker.errors import Canceled, PipelineError
+from worker.options import option
 from worker.scene import Scene
 
 REPORT_VERSION = 1
@@ -36,6 +37,20 @@ class ReconstructRequest:
     poses: Path | None = None  # known poses (transforms.json or a COLMAP sparse folder): SfM is skipped
     sfm_cache: Path | None = None  # a folder shared by jobs of one scene, holding a finished SfM
 
+
+@dataclass(frozen=True)
+class RequestOptions:
+    """The options every request takes whatever its method (sfm, gaussians, nerf): the working copy's size,
+    the held-out split, the seed, the training resolution and the device. `describe(RequestOptions())` is their
+    options document."""
+
+    max_size: int = option(1600, "Long side (px) of the working copy of each image.", min=256, max=8192)
+    eval_split: Literal["auto", "test", "every-8th", "none"] = option(
+        "auto", "Held-out views for evaluation: the dataset's test split, every 8th image, or none.")
+    seed: int = option(0, "Random seed.", min=0, max=2**31 - 1)
+    downscale: float = option(1.0, "Train and evaluate at 1/N of the input resolution (training methods).",
+                              min=1.0, max=16.0)
+    device: Literal["auto", "cpu", "cuda"] = option("auto", "Where to train; auto picks a GPU when the worker has one.")
 
 def peak_rss_bytes() -> int:
     import resource

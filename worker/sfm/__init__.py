@@ -22,37 +22,49 @@ from typing import Any
 
 from worker.context import StageContext, free_cores, write_json
 from worker.errors import Canceled, PipelineError, Warning_
+from worker.options import option
 from worker.scene import Scene
 
 
 @dataclass
 class SfmConfig:
-    feature_max_size: int = 1600  # long side (px) features are extracted at (0: the working copy's size)
-    max_features: int = 4096  # matching cost grows with its square; 4096 suffices on every shared set
-    first_octave: str = "auto"  # "auto": -1 (upsampled: the many small features GLOMAP's tracks need; with
-    # 0, lund's ~2000 keypoints per image gave no reconstruction) up to 1600 px long side, else 0
-    peak_threshold: float = 0.0066667  # SIFT contrast threshold (COLMAP's default 0.02/3)
-    low_texture: str = "no"  # "yes": extract on contrast-equalised (CLAHE) copies with a 4x lower SIFT
-    # threshold; "auto": when pre-flight finds the set textureless (median FAST corners < 300). Not the
-    # default: on dino it gives more keypoints but no better registration, at 20x the matching time.
-    camera_model: str = "SIMPLE_RADIAL"  # one camera per camera_key (device + resolution + focal)
-    refine_principal_point: str = "auto"  # "auto": when >= 10 images share a camera | "yes" | "no"
-    matcher: str = "auto"  # auto | exhaustive | sequential | retrieval
-    exhaustive_max_images: int = 250  # above this, a retrieval shortlist instead of all pairs
-    sequential_overlap: int = 12
-    retrieval_neighbors: int = 30
-    guided_matching: bool = False
-    mapper: str = "global"  # global | incremental
-    fallback: bool = True  # try the other mapper when registration < fallback_ratio
-    fallback_ratio: float = 0.95
-    warn_ratio: float = 0.8  # SFM_LOW_REGISTRATION warning below
-    fail_ratio: float = 0.4  # SFM_LOW_REGISTRATION failure below
-    min_model_size: int = 3
-    seed: int = 0
-    threads: int = 0  # 0: the context's threads (or the free cores)
-    undistort: bool = True
-    use_masks: bool = False  # restrict features to the masks (default off: background texture helps SfM;
-    # masks still travel to the Scene, undistorted, for training)
+    feature_max_size: int = option(1600, "long side (px) features are extracted at (0: the working copy's size)",
+                                   offered=False)
+    # matching cost grows with its square; 4096 suffices on every shared set
+    max_features: int = option(4096, "most SIFT features extracted per image", offered=False)
+    # "auto": -1 (upsampled: the many small features GLOMAP's tracks need; with 0, lund's ~2000 keypoints per
+    # image gave no reconstruction) up to 1600 px long side, else 0
+    first_octave: str = option("auto", "SIFT first octave: auto, -1 (upsampled) or 0", offered=False)
+    peak_threshold: float = option(0.0066667, "SIFT contrast threshold (COLMAP's default 0.02/3)", offered=False)
+    # "yes": extract on contrast-equalised (CLAHE) copies with a 4x lower SIFT threshold; "auto": when
+    # pre-flight finds the set textureless (median FAST corners < 300). Not the default: on dino it gives more
+    # keypoints but no better registration, at 20x the matching time.
+    low_texture: str = option("no", "extract on contrast-equalised copies: no, yes or auto (textureless sets)",
+                              offered=False)
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model (one camera per device + resolution + focal)",
+                               offered=False)
+    refine_principal_point: str = option(
+        "auto", "refine the principal point: auto (when >= 10 images share a camera), yes or no", offered=False)
+    matcher: str = option("auto", "pair selection: auto, exhaustive, sequential or retrieval", offered=False)
+    exhaustive_max_images: int = option(250, "above this many images, a retrieval shortlist instead of all pairs",
+                                        offered=False)
+    sequential_overlap: int = option(12, "neighbours each image is matched with (sequential matcher)",
+                                     offered=False)
+    retrieval_neighbors: int = option(30, "shortlist size per image (retrieval matcher)", offered=False)
+    guided_matching: bool = option(False, "re-match each pair guided by its two-view geometry", offered=False)
+    mapper: str = option("global", "mapper: global (GLOMAP) or incremental", offered=False)
+    fallback: bool = option(True, "try the other mapper when registration is under fallback_ratio",
+                            offered=False)
+    fallback_ratio: float = option(0.95, "registered fraction under which the other mapper is tried",
+                                   offered=False)
+    warn_ratio: float = option(0.8, "registered fraction under which SFM_LOW_REGISTRATION warns", offered=False)
+    fail_ratio: float = option(0.4, "registered fraction under which SFM_LOW_REGISTRATION fails", offered=False)
+    min_model_size: int = option(3, "fewest registered images a model may have", offered=False)
+    seed: int = option(0, "random seed", offered=False)
+    threads: int = option(0, "threads (0: the context's threads, or the free cores)", offered=False)
+    undistort: bool = option(True, "undistort the images to PINHOLE cameras for training", offered=False)
+    # default off: background texture helps SfM; masks still travel to the Scene, undistorted, for training
+    use_masks: bool = option(False, "restrict features to the masks", offered=False)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
