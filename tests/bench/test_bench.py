@@ -123,7 +123,6 @@ def test_a_run_made_by_other_engine_code_runs_again_but_still_charts(tmp_path, m
 
 
 def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path):
-    import dataclasses
 
     from worker.bench.common import finished_run, request_config
 
@@ -145,7 +144,7 @@ def test_a_run_made_with_another_definition_of_the_preset_is_not_reused(tmp_path
     old = {k: v for k, v in want.items() if k != "seconds_per_view"}
     assert with_config(old) is None  # ...but auto's seconds_per_view is not the default: auto changed
     balanced = request_config("gaussians", "balanced", {}, 0)
-    assert dataclasses.asdict(GaussiansConfig())["seconds_per_view"] == balanced["seconds_per_view"] == 0
+    assert GaussiansConfig().to_dict()["seconds_per_view"] == balanced["seconds_per_view"] == 0
     report["preset"] = "balanced"
     (tmp_path / "report.json").write_text(json.dumps(report))
     (tmp_path / "eval" / "metrics.json").write_text(json.dumps(

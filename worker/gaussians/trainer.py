@@ -21,6 +21,7 @@ from worker.gaussians.backends import BLUR, CamT, l1_ssim_loss, pick_backend, re
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.model import Adam, init_params
 from worker.gaussians.poses import PoseRefiner
+from worker.gaussians.state import GOOD, back_off, restore, snapshot
 from worker.gaussians.strategy import BudgetedGrowth
 from worker.gaussians.views import HeldOut, Views, base_factor
 from worker.native import heap_reuse
@@ -28,7 +29,6 @@ from worker.scene import Camera, Scene, hold_out_validation
 from worker.training import RETRY, Budget, Cadence, Timer, TrainingLoop, furthest_state, save_atomic
 
 CKPT = "ckpt.pt"
-GOOD = "good.pt"  # the state at the last best held-out evaluation (divergence returns there)
 
 
 def _bg_tensor(name: str, gen: torch.Generator) -> torch.Tensor:
@@ -145,84 +145,20 @@ class Trainer(TrainingLoop):
         self.perm: list[int] = []
         self.strategy = BudgetedGrowth(cfg.growth, self.n)
         self.resumed_from: int | None = None
-        self.poses = self._pose_refiner()
+        self.poses = self.pose_refiner()
         self.view_loss: dict[int, tuple[float, float]] = {}
 
-    def _pose_refiner(self) -> PoseRefiner | None:
+    def pose_refiner(self) -> PoseRefiner | None:
         lr = self.cfg.optim.pose_lr
         return PoseRefiner([c.c2w for c in self.scene.train], lr, lr * self.extent) if self.refine_poses else None
 
-    def state(self) -> dict[str, Any]:
-        return {"params": {k: v.detach().cpu() for k, v in self.params.items()}, "opt": self.opt.state_dict(),
-                "step": self.step, "elapsed": self.elapsed, "cpu_seconds": self.cpu_seconds, "curve": self.curve,
-                "gen": self.gen.get_state(), "pyrng": self.pyrng.getstate(), "perm": self.perm,
-                "strategy": self.strategy.state_dict(), "budget": self.budget, "growth": self.growth.record,
-                "res_switch": self.res_gate.switch, "extension": self.time_check.extension,
-                "divergence": self.divergence.state_dict(), "sh_cap": self.sh_cap, "sh_rows": self.sh_rows,
-                "sh_pruning": self.sh_pruning, "rejoined": self.rejoined, "view_loss": self.view_loss,
-                "poses": self.poses.state_dict() if self.poses else None, "config": self.cfg.to_dict(),
-                "sh_degree": self.sh_degree(self.fraction()), "bg": self.bg_name, "version": 2}
-
-    def load(self, st: dict[str, Any]) -> None:
-        self.params = {k: v.to(self.dev).contiguous().requires_grad_(True) for k, v in st["params"].items()}
-        self.opt = Adam(self.params, self.lrs(0.0), native=self.backend == "cpu")
-        self.opt.load_state_dict(st["opt"])
-        self.step, self.elapsed, self.cpu_seconds = st["step"], st["elapsed"], float(st["cpu_seconds"])
-        self.curve, self.perm, self.budget = list(st["curve"]), list(st["perm"]), int(st["budget"])
-        self.gen = torch.Generator()
-        self.gen.set_state(st["gen"])
-        self.pyrng = random.Random()
-        self.pyrng.setstate(st["pyrng"])
-        self.strategy = BudgetedGrowth(self.cfg.growth, self.n)
-        self.strategy.load_state_dict(st["strategy"])
-        self.growth.record = dict(st["growth"])
-        self.res_gate.switch, self.time_check.extension = st["res_switch"], st["extension"]
-        self.divergence.load_state_dict(st["divergence"])
-        self.sh_cap, self.sh_rows, self.sh_pruning = st["sh_cap"], st["sh_rows"], st["sh_pruning"]
-        self.rejoined = st["rejoined"]  # the views themselves are appended once the images are loaded
-        self.view_loss = dict(st["view_loss"])
-        self.resumed_from = self.step
-        self.poses = self._pose_refiner()
-        if self.poses is not None and st.get("poses"):
-            self.poses.load_state_dict(st["poses"])
-        ext = self.time_check.extension
-        if ext and ext.get("extended"):
-            self.max_seconds = float(ext["until"])
 
     def checkpoint(self) -> None:
         with self.timer("checkpoint"):
-            save_atomic(self.out_dir / "model" / CKPT, self.state())
+            save_atomic(self.out_dir / "model" / CKPT, snapshot(self))
 
     def back_off(self, why: str, psnr_now: float | None = None) -> None:
-        """Return to the last good state (good.pt, else a fresh start) with every learning rate halved, keeping
-        the clock and the decisions about it; or fail TRAINING_DIVERGED after backoff_max returns. The curve
-        becomes the restored state's: the points measured since are kept in the record."""
-        d = self.divergence
-        best = d.best(self.curve)
-        record = {"t": round(self.elapsed, 3), "step": self.step, "why": why,
-                  "psnr": None if psnr_now is None else round(psnr_now, 3),
-                  "best_psnr": None if best is None else round(best, 3)}
-        if not d.may_return():
-            raise PipelineError("TRAINING_DIVERGED", f"training diverged ({why}) at step {self.step}"
-                                + (f", after {len(d.returns)} return(s) with lower learning rates"
-                                   if d.returns else ""), details={"step": self.step, "backoffs": d.returns + [record]})
-        keep = {"elapsed": self.elapsed, "cpu_seconds": self.cpu_seconds, "max_seconds": self.max_seconds,
-                "resumed_from": self.resumed_from, "rejoined": self.rejoined}
-        decided = (self.time_check.extension, self.res_gate.switch)
-        curve, mult, returns = list(self.curve), d.lr_mult * 0.5, list(d.returns)
-        good = self.out_dir / "model" / GOOD
-        if good.exists():
-            self.load(torch.load(good, weights_only=False))
-        else:
-            self.fresh()
-        for k, v in keep.items():
-            setattr(self, k, v)
-        self.time_check.extension, self.res_gate.switch = decided
-        d = self.divergence
-        record.update(to_step=self.step, to_t=d.good_t if good.exists() else 0.0, lr_mult=mult,
-                      dropped=[p for p in curve if p["step"] > self.step])
-        d.lr_mult, d.returns = mult, returns + [record]
-        d.good_t = self.elapsed  # what was saved is now this state: the next good one is a later best
+        back_off(self, why, psnr_now)
 
     # -- rendering and evaluation
     def camt(self, cam: Camera, scale: float = 1.0) -> CamT:
@@ -293,7 +229,7 @@ class Trainer(TrainingLoop):
         if self.divergence.keep(self.curve, psnr_now, self.elapsed):
             self.divergence.good_t = self.elapsed
             with self.timer("checkpoint"):
-                save_atomic(self.out_dir / "model" / GOOD, self.state())
+                save_atomic(self.out_dir / "model" / GOOD, snapshot(self))
         if cfg.growth.growth == "while_improving" and self.growth.decide(
                 self.curve, self.n, self.budget, f, lambda t: self.res_scale(t / max(self.max_seconds, 1e-9)) >= 1.0):
             self.budget = self.n
@@ -420,7 +356,7 @@ class Trainer(TrainingLoop):
         saved = furthest_state([model / CKPT, model / GOOD]) if self.ctx.resume else None
         if saved is not None and saved.get("version") == 2:
             self.fresh()  # the objects a state is loaded into
-            self.load(saved)
+            restore(self, saved)
         else:
             self.fresh()
         with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)
