@@ -22,6 +22,7 @@ from worker.context import StageContext, write_json
 from worker.errors import Canceled, PipelineError
 from worker.options import option
 from worker.scene import Scene
+from worker.training.profile import peak_rss_bytes
 
 REPORT_VERSION = 1
 
@@ -52,10 +53,6 @@ class RequestOptions:
                               min=1.0, max=16.0)
     device: Literal["auto", "cpu", "cuda"] = option("auto", "Where to train; auto picks a GPU when the worker has one.")
 
-def peak_rss_bytes() -> int:
-    import resource
-
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
 def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:

@@ -36,17 +36,6 @@ def info(st: StateDep, p: CurrentUser) -> schemas.Info:
     return ops.info(st, p)
 
 
-SFM_OPTIONS: list[dict[str, Any]] = [
-    {"name": "max_size", "type": "int", "default": 1600, "min": 256, "max": 8192,
-     "help": "Long side (px) of the working copy of each image."},
-    {"name": "eval_split", "type": "choice", "default": "auto", "choices": ["auto", "test", "every-8th", "none"],
-     "help": "Held-out views for evaluation: the dataset's test split, every 8th image, or none."},
-    {"name": "seed", "type": "int", "default": 0, "min": 0, "max": 2**31 - 1, "help": "Random seed."},
-    {"name": "downscale", "type": "float", "default": 1.0, "min": 1.0, "max": 16.0,
-     "help": "Train and evaluate at 1/N of the input resolution (training methods)."},
-    {"name": "device", "type": "choice", "default": "auto", "choices": ["auto", "cpu", "cuda"],
-     "help": "Where to train; auto picks a GPU when the worker has one."},
-]
 PRESET_HELP = {
     "preview": "Seconds to a first look; lower quality.",
     "balanced": "Good quality in minutes.",
@@ -56,39 +45,30 @@ PRESET_HELP = {
 
 
 def method_options(method: str) -> list[dict[str, Any]]:
+    """The options document of a method: its config's options, then the ones every request takes. Both come
+    from config metadata (worker/options.py), so this, the CLI's -o and the web form agree."""
+    from worker.options import describe
+    from worker.pipeline import RequestOptions
+
+    common = describe(RequestOptions())
     if method == "sfm":
-        return list(SFM_OPTIONS)
+        return common
     from worker.methods import get_method
 
     own = list(get_method(method).OPTIONS)
     names = {o["name"] for o in own}
-    return own + [o for o in SFM_OPTIONS if o["name"] not in names]
+    return own + [o for o in common if o["name"] not in names]
 
 
 def validate_options(method: str, options: dict[str, Any]) -> dict[str, Any]:
     """Reject unknown options and values of the wrong type or out of range (422)."""
-    spec = {o["name"]: o for o in method_options(method)}
-    errors = []
-    clean: dict[str, Any] = {}
-    for k, v in (options or {}).items():
-        o = spec.get(k)
-        if o is None:
-            errors.append({"loc": ["body", "options", k], "msg": f"unknown option for {method}"})
-            continue
-        t = o["type"]
-        ok = (t == "int" and isinstance(v, int) and not isinstance(v, bool)) or \
-             (t == "float" and isinstance(v, int | float) and not isinstance(v, bool)) or \
-             (t == "bool" and isinstance(v, bool)) or (t in ("string",) and isinstance(v, str)) or \
-             (t == "choice" and v in (o.get("choices") or []))
-        if ok and t in ("int", "float"):
-            if o.get("min") is not None and v < o["min"] or o.get("max") is not None and v > o["max"]:
-                ok = False
-        if not ok:
-            errors.append({"loc": ["body", "options", k], "msg": f"invalid value {v!r} ({t}, range "
-                                                                 f"{o.get('min')}..{o.get('max')}, choices {o.get('choices')})"})
-            continue
-        clean[k] = v
+    from worker.options import validate
+
+    clean, errors = validate(method_options(method), options)
     if errors:
+        for e in errors:
+            if e["msg"] == "unknown option":
+                e["msg"] = f"unknown option for {method}"
         raise Problem(422, "Invalid job options.", "VALIDATION_ERROR", errors=errors)
     return clean
 

@@ -23,8 +23,8 @@ class BudgetConfig:
                             offered=False)
     # > 0: the time budget is this many seconds per view the model is fit to, capped at max_seconds
     seconds_per_view: float = 0.0
-    max_gaussians: int = option(0, "Cap on the number of gaussians (default: sized from the scene).",
-                                min=1_000, max=10_000_000)
+    max_gaussians: int = option(0, "Cap on the number of gaussians (0: sized from the scene).",
+                                min=0, max=10_000_000)
     budget_factor: float = 10.0  # gaussians per SfM point
     budget_per_view: float = 0.0  # > 0: gaussians per view instead of per SfM point
     min_budget: int = 20_000
