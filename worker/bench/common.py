@@ -351,3 +351,14 @@ def plt():
     import matplotlib.pyplot as p
 
     return p
+
+
+def save_chart(fig: Any, ax: Any, path: Path, xlabel: str, ylabel: str, dpi: int = 110, legend: int = 8) -> None:
+    """Labels, grid and legend of a one-axis chart, then writes it and frees the figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt().close(fig)

@@ -149,6 +149,8 @@ def _plot(path: Path, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from worker.bench.common import save_chart
+
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for r in rows:
         ts = [c["t"] for c in r["curve"]]
@@ -156,14 +158,8 @@ def _plot(path: Path, rows: list[dict[str, Any]]) -> None:
         ax.plot(ts, ps, marker="o", ms=3, label=f"{r['name']} ({r['psnr']:.2f} dB all test views)")
         if r["target_psnr"]:
             ax.scatter([r["target_train_seconds"]], [r["target_psnr"]], marker="x", color="k")
-    ax.set_xlabel("train seconds (2 CPU cores)")
-    ax.set_ylabel("held-out PSNR (dB, subset)")
-    ax.set_title("gaussians on lego: PSNR vs time (x = issue 4 targets)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    ax.set_title("gaussians on lego: PSNR vs time (x = targets)")
+    save_chart(fig, ax, path, "train seconds (2 CPU cores)", "held-out PSNR (dB, subset)")
 
 
 if __name__ == "__main__":  # pragma: no cover

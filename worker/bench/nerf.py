@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from worker.bench.common import machine_info
+from worker.bench.common import machine_info, save_chart
 from worker.context import StageContext, write_json
 from worker.datasets import datasets_dir
 
@@ -137,13 +137,7 @@ def _plot(rows: list[dict], path: Path) -> None:
         if c:
             ax.plot([p["t"] for p in c], [p["psnr"] for p in c], marker="o", label=f"{r['preset']} (held-out subset)")
         ax.scatter([r["train_seconds"]], [r["psnr"]], marker="*", s=120, label=f"{r['preset']} final, all test views")
-    ax.set_xlabel("train seconds")
-    ax.set_ylabel("PSNR (dB)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_chart(fig, ax, path, "train seconds", "PSNR (dB)", dpi=120, legend=7)
 
 
 if __name__ == "__main__":  # python -m worker.bench.nerf OUT [--quick] [preset ...]

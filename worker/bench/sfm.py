@@ -113,6 +113,17 @@ def compare_to_gt(est: dict[str, np.ndarray], gt: dict[str, dict[str, np.ndarray
     return res
 
 
+def reconstruction_poses(rec) -> dict[str, np.ndarray]:
+    """Image name → camera-to-world 4×4 of each registered image of a pycolmap reconstruction."""
+    est = {}
+    for iid in rec.reg_image_ids():
+        im = rec.images[iid]
+        w2c = np.eye(4)
+        w2c[:3, :4] = im.cam_from_world().matrix()
+        est[Path(im.name).name] = np.linalg.inv(w2c)
+    return est
+
+
 def scene_poses(scene) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """({name: c2w}, {name: fx}) of a Scene, in its (normalised) frame; fx rescaled to the source size is
     left to the caller (undistortion keeps the working copy's scale here)."""
@@ -253,13 +264,7 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
     if best is not None:
         res["registered"] = int(best.num_reg_images())
         if "gt" in case:
-            est = {}
-            for iid in best.reg_image_ids():
-                im = best.images[iid]
-                w2c = np.eye(4)
-                w2c[:3, :4] = im.cam_from_world().matrix()
-                est[Path(im.name).name] = np.linalg.inv(w2c)
-            g = compare_to_gt(est, case["gt"]())
+            g = compare_to_gt(reconstruction_poses(best), case["gt"]())
             res["rot_err_median_deg"] = g.get("rot_err_median_deg")
             res["centre_err_median_rel"] = g.get("centre_err_median_rel")
     (ws / "database.db").unlink(missing_ok=True)
@@ -339,14 +344,7 @@ def summarise_workdir(out_dir: Path, quick: bool = False) -> dict[str, Any]:
             gt = case["gt"]()
             sp = work / "sfm" / "sparse" / "0"
             if row["status"] == "ok" and sp.exists():
-                rec = pycolmap.Reconstruction(str(sp))
-                est = {}
-                for iid in rec.reg_image_ids():
-                    im = rec.images[iid]
-                    w2c = np.eye(4)
-                    w2c[:3, :4] = im.cam_from_world().matrix()
-                    est[Path(im.name).name] = np.linalg.inv(w2c)
-                row["gt"] = compare_to_gt(est, gt)
+                row["gt"] = compare_to_gt(reconstruction_poses(pycolmap.Reconstruction(str(sp))), gt)
             else:
                 row["gt"] = {"registered": 0, "total": len(gt)}
         if "target" in case:

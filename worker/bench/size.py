@@ -6,15 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from worker.bench.common import (
-    datasets_dir,
-    pick,
-    plt,
-    quick_lego,
-    row_from,
-    run_or_reuse,
-    write_rows,
-)
+from worker.bench.common import datasets_dir, pick, plt, quick_lego, row_from, run_or_reuse, write_rows
 from worker.bench.speed_accuracy import DATASETS
 
 BUDGETS = {"gaussians": ("max_gaussians", [10_000, 30_000, 100_000, 300_000]),

@@ -7,15 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from worker.bench.common import (
-    datasets_dir,
-    pick,
-    plt,
-    quick_lego,
-    row_from,
-    run_or_reuse,
-    write_rows,
-)
+from worker.bench.common import datasets_dir, pick, plt, quick_lego, row_from, run_or_reuse, write_rows
 
 # dataset -> (input folder relative to the datasets dir, eval split)
 DATASETS = {
