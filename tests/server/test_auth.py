@@ -78,15 +78,14 @@ def test_token_cli_prints_token_on_last_line(tmp_path):
 
 def test_options_say_what_presets_typically_cost(client, make_token):
     """GET /options carries each preset's typical cost from the committed benchmark files."""
-    from server.presets import METHOD_CSV
-
     h = {"Authorization": f"Bearer {make_token()}"}
     body = client.get("/api/v1/options", headers=h).json()
     by = {m["method"]: {p["name"]: p for p in m["presets"]} for m in body["methods"]}
-    for method, (path, _) in METHOD_CSV.items():
-        if not path.exists():
-            continue
+    costed = [m for m in ("gaussians", "nerf") if by[m]["preview"]["typical"]]
+    assert costed, "no training method's presets are costed"
+    for method in costed:
         t = by[method]["preview"]["typical"]
+        assert (REPO / t["source"]).is_file(), t["source"]
         assert t["train_seconds"] > 0 and t["psnr"] > 10 and t["model_bytes"] > 0, t
         assert t["source"].startswith("docs/benchmarks/") and t["datasets"]
         assert by[method]["balanced"]["typical"]["train_seconds"] > t["train_seconds"]
