@@ -67,55 +67,8 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
     if req.sfm_cache is not None and ctx.scene_cache is None:
         ctx.scene_cache = req.sfm_cache
 
-    def stage(name: str):
-        return _Stage(name, ctx, report)
-
     try:
-        from worker import ingest as ingest_mod
-
-        with stage("ingest"):
-            source = req.poses or req.input_path
-            ingested = ingest_mod.ingest(Path(source), out / "ingest", ingest_mod.IngestConfig(
-                **_pick(req.options, ingest_mod.IngestConfig)), ctx)
-            report["ingest"] = {"kind": ingested.kind, "images": len(ingested.images),
-                                "rejected": ingested.rejected}
-
-        scene: Scene
-        if ingested.known_poses is not None:
-            scene = ingested.known_poses
-            report["sfm"] = {"skipped": True, "reason": f"known poses ({ingested.kind})"}
-        else:
-            from worker import sfm as sfm_mod
-
-            with stage("sfm"):
-                scene = _run_or_reuse_sfm(sfm_mod, ingested, req, ctx)
-                report["sfm"] = json.loads((out / "sfm" / "report.json").read_text()) \
-                    if (out / "sfm" / "report.json").exists() else {}
-        split = req.eval_split
-        if split == "auto":
-            has_test = any(c.split == "test" for c in scene.cameras)
-            split = "test" if has_test else ("none" if req.method == "sfm" else "every-8th")
-        from worker.sfm import assign_split
-
-        assign_split(scene, split)
-        report["eval_split"] = split
-
-        with stage("export"):
-            scene.save(out / "scene")  # normalised cameras + points: what the renderers and the stream use
-            export_scene(scene, out / "exports")
-        if req.method != "sfm":
-            from worker.methods import get_method
-
-            method = get_method(req.method)
-            options = dict(req.options)
-            factor = float(options.pop("downscale", 1.0) or 1.0)
-            if factor > 1.0:
-                # One place for every method: train and evaluate on cameras (and images) at 1/factor size.
-                scene.cameras = [c.scaled(1.0 / factor) for c in scene.cameras]
-                report["downscale"] = factor
-            with stage("train"):
-                metrics = method.train(scene, out, req.preset, options, ctx)
-            report["metrics"] = {k: v for k, v in metrics.items() if k not in ("views", "curve")}
+        _run_stages(req, ctx, report)
         report["status"] = "succeeded"
     except Canceled:
         report["status"] = "canceled"
@@ -141,6 +94,75 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
         report["peak_rss_bytes"] = peak_rss_bytes()
         write_json(out / "report.json", report)
     return report
+
+
+def _run_stages(req: ReconstructRequest, ctx: StageContext, report: dict[str, Any]) -> None:
+    """The stages in order: ingest, sfm (or the known poses), the held-out split, export, then training for
+    every method but sfm. Fills report as it goes; errors go to the caller, which records them."""
+    out = req.out_dir
+    scene = _ingest_and_pose(req, ctx, report)
+    _assign_eval_split(scene, req, report)
+
+    with _Stage("export", ctx, report):
+        scene.save(out / "scene")  # normalised cameras + points: what the renderers and the stream use
+        export_scene(scene, out / "exports")
+    if req.method != "sfm":
+        _train(scene, req, ctx, report)
+
+
+def _ingest_and_pose(req: ReconstructRequest, ctx: StageContext, report: dict[str, Any]) -> Scene:
+    """Ingest the input, then pose it: its known poses when it has them, else SfM (run or reused)."""
+    from worker import ingest as ingest_mod
+
+    out = req.out_dir
+    with _Stage("ingest", ctx, report):
+        source = req.poses or req.input_path
+        ingested = ingest_mod.ingest(Path(source), out / "ingest", ingest_mod.IngestConfig(
+            **_pick(req.options, ingest_mod.IngestConfig)), ctx)
+        report["ingest"] = {"kind": ingested.kind, "images": len(ingested.images),
+                            "rejected": ingested.rejected}
+
+    scene: Scene
+    if ingested.known_poses is not None:
+        scene = ingested.known_poses
+        report["sfm"] = {"skipped": True, "reason": f"known poses ({ingested.kind})"}
+    else:
+        from worker import sfm as sfm_mod
+
+        with _Stage("sfm", ctx, report):
+            scene = _run_or_reuse_sfm(sfm_mod, ingested, req, ctx)
+            report["sfm"] = json.loads((out / "sfm" / "report.json").read_text()) \
+                if (out / "sfm" / "report.json").exists() else {}
+    return scene
+
+
+def _assign_eval_split(scene: Scene, req: ReconstructRequest, report: dict[str, Any]) -> None:
+    """Resolve the "auto" split (the dataset's test split, else none for sfm and every-8th otherwise) and
+    mark the held-out views."""
+    split = req.eval_split
+    if split == "auto":
+        has_test = any(c.split == "test" for c in scene.cameras)
+        split = "test" if has_test else ("none" if req.method == "sfm" else "every-8th")
+    from worker.sfm import assign_split
+
+    assign_split(scene, split)
+    report["eval_split"] = split
+
+
+def _train(scene: Scene, req: ReconstructRequest, ctx: StageContext, report: dict[str, Any]) -> None:
+    """Train the request's method, at 1/downscale of the cameras' size, and record its metrics."""
+    from worker.methods import get_method
+
+    method = get_method(req.method)
+    options = dict(req.options)
+    factor = float(options.pop("downscale", 1.0) or 1.0)
+    if factor > 1.0:
+        # One place for every method: train and evaluate on cameras (and images) at 1/factor size.
+        scene.cameras = [c.scaled(1.0 / factor) for c in scene.cameras]
+        report["downscale"] = factor
+    with _Stage("train", ctx, report):
+        metrics = method.train(scene, req.out_dir, req.preset, options, ctx)
+    report["metrics"] = {k: v for k, v in metrics.items() if k not in ("views", "curve")}
 
 
 class _Stage:

@@ -395,6 +395,39 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
 
     cpu: dict[str, float] = {}
     report["cpu_seconds"] = cpu
+    stage = _stage_timer(timings, cpu)
+    try:
+        ctx.progress(0.02, "extracting features")
+        report["features"] = stage("features", lambda: extract(db, image_root, ingested, config, ctx, threads))
+        ctx.check_cancel()
+        report["matching"] = stage("matching", lambda: match(db, ingested, config, ctx, threads))
+        report["matcher"] = report["matching"]["matcher"]
+        ctx.check_cancel()
+        refine_pp = _refine_pp(config, ingested)
+        best, best_recs, attempts = _map_best(db, image_root, out_dir, config, ctx, threads, refine_pp, n,
+                                              report, stage)
+        report["mapping"] = attempts
+        _require_reconstruction(best, n, report)
+        reg_names, warnings = _check_registration(best, best_recs, names, n, config, out_dir, report)
+        ctx.progress(0.85, "undistorting")
+        scene = stage("undistort", lambda: _undistort_to_scene(best, out_dir / "sparse" / "0", image_root,
+                                                               out_dir, names, ingested, ctx, threads))
+        _finish_report(scene, best, warnings, timings, cpu, out_dir, report, ctx)
+        ctx.progress(1.0, f"registered {len(reg_names)}/{n}")
+        return scene
+    except PipelineError as e:
+        cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
+        report["error"] = e.to_dict()
+        write_json(out_dir / "report.json", report)
+        raise
+    except Canceled:
+        report["error"] = {"code": "CANCELED", "message": "canceled"}
+        write_json(out_dir / "report.json", report)
+        raise
+
+
+def _stage_timer(timings: dict[str, float], cpu: dict[str, float]) -> Callable[[str, Callable[[], Any]], Any]:
+    """A `stage(name, fn)` runner that records each stage's wall and CPU seconds into timings and cpu."""
 
     def stage(name: str, fn: Callable[[], Any]) -> Any:
         import resource
@@ -408,90 +441,92 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
             # CPU seconds (all threads, and the mapping child): comparable across machine load
             cpu[name] = round(time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime - c0, 3)
 
-    try:
-        ctx.progress(0.02, "extracting features")
-        report["features"] = stage("features", lambda: extract(db, image_root, ingested, config, ctx, threads))
-        ctx.check_cancel()
-        report["matching"] = stage("matching", lambda: match(db, ingested, config, ctx, threads))
-        report["matcher"] = report["matching"]["matcher"]
-        ctx.check_cancel()
-        refine_pp = _refine_pp(config, ingested)
-        attempts = []
-        mappers = [config.mapper]
-        if config.fallback:
-            mappers.append("incremental" if config.mapper == "global" else "global")
-        best = None
-        best_recs: list = []
-        for k, mapper in enumerate(mappers):
-            ctx.progress(0.5 + 0.15 * k, f"mapping ({mapper})")
-            recs = stage(f"mapping_{mapper}", lambda m=mapper: map_sparse(
-                db, image_root, out_dir / "mapping" / m, m, config, ctx, threads, refine_pp))
-            ctx.check_cancel(force=True)
-            comp = [_rec_summary(r) for r in recs]
-            attempts.append({"mapper": mapper, "components": comp,
-                             "registered": comp[0]["registered"] if comp else 0})
-            if recs and (best is None or _better(recs[0], best)):
-                best, best_recs = recs[0], recs
-                report["mapper"] = mapper
-            if best is not None and best.num_reg_images() >= config.fallback_ratio * n:
-                break
-        report["mapping"] = attempts
-        if best is None or best.num_reg_images() < 2:
-            raise PipelineError("SFM_NO_RECONSTRUCTION", f"No reconstruction could be made from the {n} images: "
-                                f"{report['matching'].get('verified_pairs', 0)} image pairs matched.",
-                                details={"verified_pairs": report["matching"].get("verified_pairs", 0),
-                                         "total": n})
-        reg_names = {best.images[i].name for i in best.reg_image_ids()}
-        unregistered = sorted(names[k] for k in names if k not in reg_names)
-        ratio = len(reg_names) / n
-        report.update(registered=len(reg_names), ratio=round(ratio, 4), unregistered=unregistered,
-                      mean_reproj_error=float(best.compute_mean_reprojection_error()),
-                      points=int(best.num_points3D()),
-                      components=[r.num_reg_images() for r in best_recs])
-        sparse0 = out_dir / "sparse" / "0"
-        if sparse0.exists():
-            shutil.rmtree(sparse0)
-        sparse0.mkdir(parents=True)
-        best.write_binary(str(sparse0))
-        warnings: list[Warning_] = []
-        if ratio < config.fail_ratio:
-            raise PipelineError("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
-                                f"({ratio:.0%}).", details={"registered": len(reg_names), "total": n,
-                                                            "ratio": ratio, "unregistered": unregistered})
-        if ratio < config.warn_ratio:
-            warnings.append(Warning_("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
-                                     f"({ratio:.0%}); the others are left out.",
-                                     details={"registered": len(reg_names), "total": n, "ratio": ratio,
-                                              "unregistered": unregistered}))
-        big = [r.num_reg_images() for r in best_recs if r.num_reg_images() >= config.min_model_size]
-        if len(big) > 1:
-            warnings.append(Warning_("SFM_MULTIPLE_COMPONENTS", f"The photos form {len(big)} separate groups "
-                                     f"(sizes {big}); the largest ({big[0]}) is used.", details={"sizes": big}))
-        ctx.progress(0.85, "undistorting")
-        scene = stage("undistort", lambda: _undistort_to_scene(best, sparse0, image_root, out_dir, names,
-                                                               ingested, ctx, threads))
-        report["bounded"] = scene.bounded
-        report["cameras"] = [{"camera_id": c.camera_id, "model": c.model_name, "width": c.width,
-                              "height": c.height, "params": [float(x) for x in c.params]}
-                             for c in best.cameras.values()]
-        for w in warnings:
-            ctx.warn(w)
-        report["warnings"] = [w.to_dict() for w in warnings]
-        report["timings"]["total"] = round(sum(v for k, v in timings.items() if k != "total"), 3)
-        cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
-        write_json(out_dir / "report.json", report)
-        shutil.rmtree(out_dir / "mapping", ignore_errors=True)
-        ctx.progress(1.0, f"registered {len(reg_names)}/{n}")
-        return scene
-    except PipelineError as e:
-        cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
-        report["error"] = e.to_dict()
-        write_json(out_dir / "report.json", report)
-        raise
-    except Canceled:
-        report["error"] = {"code": "CANCELED", "message": "canceled"}
-        write_json(out_dir / "report.json", report)
-        raise
+    return stage
+
+
+def _map_best(db: Path, image_root: Path, out_dir: Path, config: SfmConfig, ctx: StageContext, threads: int,
+              refine_pp: bool, n: int, report: dict[str, Any], stage: Callable) -> tuple[Any, list, list]:
+    """Run the configured mapper, then (with fallback) the other one until enough images register; keep
+    the best reconstruction. Returns (best or None, its components, the attempts' summaries)."""
+    attempts = []
+    mappers = [config.mapper]
+    if config.fallback:
+        mappers.append("incremental" if config.mapper == "global" else "global")
+    best = None
+    best_recs: list = []
+    for k, mapper in enumerate(mappers):
+        ctx.progress(0.5 + 0.15 * k, f"mapping ({mapper})")
+        recs = stage(f"mapping_{mapper}", lambda m=mapper: map_sparse(
+            db, image_root, out_dir / "mapping" / m, m, config, ctx, threads, refine_pp))
+        ctx.check_cancel(force=True)
+        comp = [_rec_summary(r) for r in recs]
+        attempts.append({"mapper": mapper, "components": comp,
+                         "registered": comp[0]["registered"] if comp else 0})
+        if recs and (best is None or _better(recs[0], best)):
+            best, best_recs = recs[0], recs
+            report["mapper"] = mapper
+        if best is not None and best.num_reg_images() >= config.fallback_ratio * n:
+            break
+    return best, best_recs, attempts
+
+
+def _require_reconstruction(best, n: int, report: dict[str, Any]) -> None:
+    """Fail with SFM_NO_RECONSTRUCTION when no model with at least two registered images was made."""
+    if best is None or best.num_reg_images() < 2:
+        raise PipelineError("SFM_NO_RECONSTRUCTION", f"No reconstruction could be made from the {n} images: "
+                            f"{report['matching'].get('verified_pairs', 0)} image pairs matched.",
+                            details={"verified_pairs": report["matching"].get("verified_pairs", 0),
+                                     "total": n})
+
+
+def _check_registration(best, best_recs: list, names: dict[str, str], n: int, config: SfmConfig,
+                        out_dir: Path, report: dict[str, Any]) -> tuple[set[str], list[Warning_]]:
+    """Record the best model's registration in the report, write it to sparse/0, and judge it: fail under
+    fail_ratio, warn under warn_ratio or when the photos form several groups. Returns (registered names,
+    warnings)."""
+    reg_names = {best.images[i].name for i in best.reg_image_ids()}
+    unregistered = sorted(names[k] for k in names if k not in reg_names)
+    ratio = len(reg_names) / n
+    report.update(registered=len(reg_names), ratio=round(ratio, 4), unregistered=unregistered,
+                  mean_reproj_error=float(best.compute_mean_reprojection_error()),
+                  points=int(best.num_points3D()),
+                  components=[r.num_reg_images() for r in best_recs])
+    sparse0 = out_dir / "sparse" / "0"
+    if sparse0.exists():
+        shutil.rmtree(sparse0)
+    sparse0.mkdir(parents=True)
+    best.write_binary(str(sparse0))
+    warnings: list[Warning_] = []
+    if ratio < config.fail_ratio:
+        raise PipelineError("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
+                            f"({ratio:.0%}).", details={"registered": len(reg_names), "total": n,
+                                                        "ratio": ratio, "unregistered": unregistered})
+    if ratio < config.warn_ratio:
+        warnings.append(Warning_("SFM_LOW_REGISTRATION", f"Only {len(reg_names)}/{n} images could be placed "
+                                 f"({ratio:.0%}); the others are left out.",
+                                 details={"registered": len(reg_names), "total": n, "ratio": ratio,
+                                          "unregistered": unregistered}))
+    big = [r.num_reg_images() for r in best_recs if r.num_reg_images() >= config.min_model_size]
+    if len(big) > 1:
+        warnings.append(Warning_("SFM_MULTIPLE_COMPONENTS", f"The photos form {len(big)} separate groups "
+                                 f"(sizes {big}); the largest ({big[0]}) is used.", details={"sizes": big}))
+    return reg_names, warnings
+
+
+def _finish_report(scene: Scene, best, warnings: list[Warning_], timings: dict[str, float],
+                   cpu: dict[str, float], out_dir: Path, report: dict[str, Any], ctx: StageContext) -> None:
+    """Emit the warnings, complete and write report.json, and drop the mapping scratch folders."""
+    report["bounded"] = scene.bounded
+    report["cameras"] = [{"camera_id": c.camera_id, "model": c.model_name, "width": c.width,
+                          "height": c.height, "params": [float(x) for x in c.params]}
+                         for c in best.cameras.values()]
+    for w in warnings:
+        ctx.warn(w)
+    report["warnings"] = [w.to_dict() for w in warnings]
+    report["timings"]["total"] = round(sum(v for k, v in timings.items() if k != "total"), 3)
+    cpu["total"] = round(sum(v for k, v in cpu.items() if k != "total"), 3)
+    write_json(out_dir / "report.json", report)
+    shutil.rmtree(out_dir / "mapping", ignore_errors=True)
 
 
 def _known_poses(ingested, out_dir: Path, report: dict[str, Any], ctx: StageContext) -> Scene:

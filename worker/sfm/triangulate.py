@@ -121,10 +121,7 @@ def triangulate_known(scene: Scene, work_dir: Path, config: TriangulateConfig, c
 
 
 def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, ctx: StageContext):
-    import pycolmap
-    from PIL import Image as PILImage
-
-    from worker.sfm import _Canceller, _quiet_logs, _threads, remove_database
+    from worker.sfm import _quiet_logs, _threads, remove_database
 
     _quiet_logs()
     threads = _threads(config, ctx)  # reads config.threads, as SfmConfig's
@@ -136,7 +133,34 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
     names = [str(p.relative_to(root)) for p in paths]
     timings: dict[str, float] = {}
 
-    # one PINHOLE camera per intrinsics, at the image file's own resolution (the scene's cameras may be scaled)
+    timings["features"] = _extract_pinhole(db, root, cams, paths, names, config, ctx, threads)
+    ctx.progress(0.4, "points: matching pose neighbours")
+
+    pairs = neighbor_pairs(cams, config.neighbors)
+    timings["matching"] = _match_pairs(db, work_dir, names, pairs, ctx, threads)
+    ctx.progress(0.7, "points: triangulating")
+
+    rec, verified = _posed_model(db, cams, names)
+    t = time.perf_counter()
+    rec = _triangulate_model(rec, db, root, work_dir, ctx, threads)
+    timings["triangulation"] = round(time.perf_counter() - t, 2)
+    pts, cols, track, err = _model_points(rec)
+    remove_database(db)
+    shutil.rmtree(work_dir / "sparse", ignore_errors=True)
+    return pts, cols, {"pairs": len(pairs), "verified_pairs": verified, "timings": timings,
+                       "mean_reproj_error": err, "mean_track_length": float(track.mean()) if len(track) else 0.0}
+
+
+def _extract_pinhole(db: Path, root: Path, cams: list[Camera], paths: list[Path], names: list[str],
+                     config: TriangulateConfig, ctx: StageContext, threads: int) -> float:
+    """Extract SIFT features into db with one PINHOLE camera per intrinsics, at the image file's own
+    resolution (the scene's cameras may be scaled), so the known intrinsics are kept. Returns the
+    extraction's seconds."""
+    import pycolmap
+    from PIL import Image as PILImage
+
+    from worker.sfm import _Canceller
+
     groups: dict[tuple, list[int]] = {}
     for i, (c, p) in enumerate(zip(cams, paths, strict=True)):
         with PILImage.open(p) as im:
@@ -159,10 +183,17 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
             pycolmap.extract_features(str(db), str(root), image_names=[names[i] for i in idx],
                                       camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                       extraction_options=opts, device=pycolmap.Device.cpu, cancellation_token=token)
-    timings["features"] = round(time.perf_counter() - t, 2)
-    ctx.progress(0.4, "points: matching pose neighbours")
+    return round(time.perf_counter() - t, 2)
 
-    pairs = neighbor_pairs(cams, config.neighbors)
+
+def _match_pairs(db: Path, work_dir: Path, names: list[str], pairs: list, ctx: StageContext,
+                 threads: int) -> float:
+    """Match and verify only the given pose-neighbour pairs (written to work_dir/pairs.txt). Returns the
+    matching's seconds."""
+    import pycolmap
+
+    from worker.sfm import _Canceller
+
     pairs_file = work_dir / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     mopts = pycolmap.FeatureMatchingOptions()
@@ -176,11 +207,14 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
     with _Canceller(ctx) as token:
         pycolmap.match_image_pairs(str(db), matching_options=mopts, pairing_options=iopts,
                                    verification_options=vopts, device=pycolmap.Device.cpu, cancellation_token=token)
-    timings["matching"] = round(time.perf_counter() - t, 2)
-    ctx.progress(0.7, "points: triangulating")
+    return round(time.perf_counter() - t, 2)
 
-    # the model the triangulator fills: the database's own cameras, rigs, frames and images (their ids must
-    # match), with each frame's pose from the known camera
+
+def _posed_model(db: Path, cams: list[Camera], names: list[str]):
+    """The model the triangulator fills: the database's own cameras, rigs, frames and images (their ids must
+    match), with each frame's pose from the known camera. Returns (reconstruction, verified pair count)."""
+    import pycolmap
+
     pose = {n: np.linalg.inv(c.c2w_np)[:3, :4] for n, c in zip(names, cams, strict=True)}
     rec = pycolmap.Reconstruction()
     dbh = pycolmap.Database.open(str(db))
@@ -200,14 +234,26 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
         rec.add_frame(fr)
     for im in images.values():
         rec.add_image(im)
-    t = time.perf_counter()
+    return rec, verified
+
+
+def _triangulate_model(rec, db: Path, root: Path, work_dir: Path, ctx: StageContext, threads: int):
+    """Triangulate points into the posed model (poses and intrinsics fixed), keeping two-view tracks."""
+    import pycolmap
+
+    from worker.sfm import _Canceller
+
     tri_opts = pycolmap.IncrementalPipelineOptions()
     tri_opts.num_threads = threads
     tri_opts.triangulation.ignore_two_view_tracks = False  # an init wants every point the poses support
     with _Canceller(ctx) as token:
-        rec = pycolmap.triangulate_points(rec, str(db), str(root), str(work_dir / "sparse"), clear_points=True,
-                                          options=tri_opts, refine_intrinsics=False, cancellation_token=token)
-    timings["triangulation"] = round(time.perf_counter() - t, 2)
+        return pycolmap.triangulate_points(rec, str(db), str(root), str(work_dir / "sparse"), clear_points=True,
+                                           options=tri_opts, refine_intrinsics=False, cancellation_token=token)
+
+
+def _model_points(rec):
+    """The model's points as arrays: (xyz float32, colours uint8, track lengths, mean reprojection error or
+    None when it has no points)."""
     if rec.num_points3D():
         pts = np.array([p.xyz for p in rec.points3D.values()], np.float32)
         cols = np.array([p.color for p in rec.points3D.values()], np.uint8)
@@ -215,10 +261,7 @@ def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, 
         err = float(rec.compute_mean_reprojection_error())
     else:
         pts, cols, track, err = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0), None
-    remove_database(db)
-    shutil.rmtree(work_dir / "sparse", ignore_errors=True)
-    return pts, cols, {"pairs": len(pairs), "verified_pairs": verified, "timings": timings,
-                       "mean_reproj_error": err, "mean_track_length": float(track.mean()) if len(track) else 0.0}
+    return pts, cols, track, err
 
 
 __all__ = ["TriangulateConfig", "neighbor_pairs", "triangulate_known"]
