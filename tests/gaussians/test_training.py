@@ -68,9 +68,8 @@ def test_photos_train_at_most_1600_px_unless_asked():
 FAST = {"max_seconds": 1e6, "eval_points": 3, "eval_views": 2, "max_gaussians": 3000, "init_random": 1500,
         "densify_every": 20, "densify_from_step": 20, "checkpoint_seconds": 1e6}
 
-# the growth rule with compaction and a refinement window after it, half resolution until the count stops
-# growing and sizing by pixels: `auto` until session 18 (the trainer keeps the mechanisms; `auto` now trains
-# the whole schedule its views size)
+
+
 def _tiny_lego(datasets: Path, n_train=10, n_test=3, factor=0.125):
     from worker.scene import Scene, load_transforms
 
