@@ -78,6 +78,8 @@ def run_gaussians_bench(out_dir: Path, quick: bool = False,
     """Train each run on lego and collect its figures. quick: 20 train / 5 test views at 100×100 and a 20 s
     budget (a smoke run of the whole path, not the benchmark)."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if isinstance(presets, str):  # the CLI's --presets a,b
+        presets = tuple(p for p in presets.split(",") if p)
     import worker.gaussians as gaussians
     from worker.context import free_cores
     from worker.scene import load_transforms

@@ -38,6 +38,8 @@ def run_nerf_bench(out_dir: Path, quick: bool = False, presets: tuple[str, ...] 
                    threads: int | None = None, options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train each preset on lego and collect its figures. quick: 20 train / 5 test views at 200×200 and a
     30 s budget (a smoke run of the whole path, not the benchmark)."""
+    if isinstance(presets, str):  # the CLI's --presets a,b
+        presets = tuple(p for p in presets.split(",") if p)
     import worker.nerf as nerf
     from worker.context import free_cores
     from worker.scene import load_transforms
