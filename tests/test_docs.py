@@ -12,7 +12,7 @@ from pathlib import Path
 from tests.conftest import REPO
 
 # an absolute path on a build machine: a home or work folder, or pytest's temporary folders. Not after a word
-# character, a dot, $, ~ or another slash, so "out_dir/work/case", "$HOME/x" and URLs do not count
+# character, a dot, $, ~ or another slash, so a relative "out_dir/..." path, "$HOME/x" and URLs do not count
 BUILD_PATH = re.compile(r"(?<![\w.$~/-])/(?:work|root|home)/[\w.$-]|/tmp/pytest-of-\w")
 # numbered labels of tuning sessions and runs, and of preset versions
 RUN_LABELS = [
@@ -95,4 +95,4 @@ def test_the_label_patterns_catch_labels_and_spare_ordinary_words():
                  "ssim 0.98", "s3 bucket", "rerun at 09045db", "a second run 34.69 dB"):
         assert not labelled(word), word
     assert BUILD_PATH.search(" /" "work/main/x") and BUILD_PATH.search('"/' 'root/.cache"')
-    assert not BUILD_PATH.search("out_dir/work/case") and not BUILD_PATH.search("https://x.org/home/a")
+    assert not BUILD_PATH.search("out_dir/" "work/case") and not BUILD_PATH.search("https://x.org/" "home/a")
