@@ -123,7 +123,7 @@ inline Ewa8 ewa8(const Cam& cam, v8f px, v8f py, v8f pz, const v8f* q, const v8f
 
 // -> means2d [N,2], conics [N,3], colors [N,3], opacities [N], depths [N], extents [N,2]. Eight gaussians at a
 // time, one per vector lane: the scalar loop took 7.3 ms a step (forward) and 10.1 (backward) of lego `auto`'s
-// ~104 at 139k gaussians (session 20's profile).
+// ~104 at 139k gaussians.
 std::vector<torch::Tensor> project_forward(torch::Tensor means, torch::Tensor quats, torch::Tensor log_scales,
                                            torch::Tensor opacity_logits, torch::Tensor sh0, torch::Tensor shN,
                                            int64_t sh_degree, torch::Tensor viewmat, double fx, double fy,

@@ -292,7 +292,7 @@ static void pack_records(Rec* rec, const float* m, const float* ext, const float
 // tile offsets [T+1], ids [M], seconds spent [binning+sort, rasterization] (float64 [2]), and for the backward
 // pass: each pair's span mask (int32 [M]; 0 past where its tile's pixels all stopped) and the gaussians' records
 // (float32 [N,16]). The backward reads them instead of recomputing them: the span masks' square roots and the
-// records' gather were 16 % and 6 % of its time on lego (session 29, docs/benchmarks/kernels). tile_mask: empty
+// records' gather were 16 % and 6 % of its time on lego (docs/benchmarks/kernels). tile_mask: empty
 // (every tile), or uint8 [tiles_y * tiles_x] where 0 leaves a tile unrendered (its pixels the background, T = 1,
 // no pairs), so that the backward pass skips it too.
 std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tensor conics, torch::Tensor colors,
@@ -381,7 +381,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
         T[v] = contrib ? next_t : T[v];
         LK[v] = contrib ? kf : LK[v];
         ACT[v] = ACT[v] & ~term;
-        // a vector's bit clears without a branch on the pixel maths (3-7 % of this pass, session 29)
+        // a vector's bit clears without a branch on the pixel maths (3-7 % of this pass)
         live &= ~(static_cast<uint32_t>(mask_bits(ACT[v]) == 0) << v);
       } while (todo);
     }
@@ -408,7 +408,7 @@ std::vector<torch::Tensor> rasterize_forward(torch::Tensor means2d, torch::Tenso
 }
 
 // Returns grad means2d [N,2], conics [N,3], colors [N,3], opacities [N], background [3]. (AbsGS's per-pixel
-// |dL/dmean2d| sum was computed here too and never used: growth ranked by it lost on fox (session 14), and
+// |dL/dmean2d| sum was computed here too and never used: growth ranked by it lost on fox, and
 // dropping it took 5-14 % off this pass.)
 std::vector<torch::Tensor> rasterize_backward(torch::Tensor records, torch::Tensor background, torch::Tensor offsets,
                                               torch::Tensor ids, torch::Tensor masks, torch::Tensor final_t,
