@@ -275,8 +275,10 @@ def run_colmap_cli(case: dict[str, Any], out: Path, threads: int, timeout: float
 
 
 def run_sfm_bench(out_dir: Path, quick: bool = False, colmap: bool | None = None,
-                  datasets: list[str] | None = None) -> dict[str, Any]:
+                  datasets: list[str] | str | None = None) -> dict[str, Any]:
     """Run the suite; writes out_dir/sfm_bench.{csv,json,png}. Returns the JSON summary."""
+    if isinstance(datasets, str):  # the CLI's --datasets a,b
+        datasets = [d for d in datasets.split(",") if d]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cases = _cases(quick)
