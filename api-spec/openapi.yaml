@@ -8,14 +8,24 @@ info:
     `Authorization: Bearer <token>` (tokens: `photofield token create NAME`). Errors are RFC 9457
     `application/problem+json` documents with a stable `code`. Another owner's ids answer 404.
 
-    Clients that cannot set headers (EventSource, WebSocket) may pass the token as `?access_token=`.
+    Bearer tokens never travel in URLs: `?access_token=` is refused on every route (401 `TOKEN_IN_URL`; a
+    WebSocket is closed with 4401). Clients that cannot set headers (EventSource, WebSocket) trade the token
+    for a ticket with `POST /api/v1/jobs/{job_id}/tickets` and pass `?ticket=`: good for that job only, for
+    one read-only purpose (`scope`: `stream` or `events`), for 60 seconds (checked when the connection
+    opens), and not after the token it was issued through is revoked. A ticket is not a token: it is
+    refused everywhere else. Access logs show neither (`ticket=***`).
+
+    Every response carries `Content-Security-Policy`, `X-Content-Type-Options: nosniff`,
+    `Referrer-Policy: no-referrer` and `X-Frame-Options: DENY` (`frame-ancestors 'none'`).
 
     **Server-sent events** (`GET /api/v1/jobs/{job_id}/events`): each stored event is sent with `id:` (resume
     with `Last-Event-ID`), `event:` one of `state`, `stage`, `progress` (the current stage's own fraction),
     `warning`, `log`, and JSON `data:`. After each batch an `event: job` carries the full Job; `event: end`
     closes the stream once the job is finished.
 
-    **Live frames** (`WS /api/v1/jobs/{job_id}/stream?access_token=…`, not expressible in OpenAPI): the client
+    **Live frames** (`WS /api/v1/jobs/{job_id}/stream`, authenticated by the Authorization header or
+    `?ticket=` with a `stream` ticket for the job, else closed with 4401; 4404 for a job the caller may not
+    see; not expressible in OpenAPI): the client
     sends JSON `{"pose": [16 numbers, camera-to-world row-major, OpenCV axes, the normalised frame of the job's
     cameras.json], "w": int, "h": int, "fov": degrees, "seq": int, "moving": bool}`; only the newest request
     is rendered (stale ones are dropped). Each answer is a text message `{"seq", "w", "h", "render_ms"}`
@@ -324,10 +334,31 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/tickets:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [jobs]
+      summary: A 60-second read-only ticket for the job's stream or events, to use as ?ticket= instead of a token
+      description: |
+        Authenticated by the Authorization header only. The ticket is bound to this job, its scope, the caller
+        and the token it was issued through; pass it as `?ticket=` to `WS /api/v1/jobs/{job_id}/stream`
+        (scope `stream`) or `GET /api/v1/jobs/{job_id}/events` (scope `events`). Get a new one for each
+        connection: it is checked when a connection opens.
+      operationId: createTicket
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/TicketCreate"}}}
+      responses:
+        "201": {description: Ticket, content: {application/json: {schema: {$ref: "#/components/schemas/Ticket"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/events:
     parameters:
       - {$ref: "#/components/parameters/JobId"}
       - {name: Last-Event-ID, in: header, schema: {type: string}}
+      - {name: ticket, in: query, description: "An `events` ticket for this job (POST /api/v1/jobs/{job_id}/tickets), for clients that cannot send the Authorization header", schema: {type: string}}
     get:
       tags: [jobs]
       summary: Server-sent events of the job (state, stage, progress, warning, log); resumes after Last-Event-ID
@@ -597,6 +628,20 @@ components:
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Job"}}
         total: {type: integer}
+    TicketScope: {type: string, enum: [stream, events], description: "stream: WS /jobs/{job_id}/stream; events: GET /jobs/{job_id}/events"}
+    TicketCreate:
+      type: object
+      required: [scope]
+      properties:
+        scope: {$ref: "#/components/schemas/TicketScope"}
+    Ticket:
+      type: object
+      required: [ticket, expires_at, job_id, scope]
+      properties:
+        ticket: {type: string, description: "opaque; pass it as ?ticket= (it is not a bearer token)"}
+        expires_at: {type: string, format: date-time}
+        job_id: {type: string}
+        scope: {$ref: "#/components/schemas/TicketScope"}
     Artifact:
       type: object
       required: [name, bytes, media_type]

@@ -11,8 +11,9 @@ from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server import problems
+from server import problems, tickets
 from server.auth import FailedAuthLimiter
+from server.security import HeaderPolicy, SecurityHeaders, TokenInUrlGuard, install_log_redaction
 from worker.settings import REPO_ROOT, Settings, get_settings
 from worker.storage import Storage
 from worker.store import Database
@@ -27,6 +28,8 @@ class AppState:
     db: Database
     storage: Storage
     auth_limiter: FailedAuthLimiter
+    ticket_key: bytes = b""  # signs stream tickets (server/tickets.py)
+    header_policy: HeaderPolicy = field(default_factory=HeaderPolicy)
     renderers: dict = field(default_factory=dict)  # job id -> (checkpoint stamp, renderer)
 
 
@@ -38,11 +41,17 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         db.migrate()
     app = FastAPI(title="Photofield API", version="1.0.0", docs_url="/api/docs", redoc_url=None,
                   openapi_url="/api/openapi.json")
+    policy = HeaderPolicy()  # HeaderPolicy(framing={"/embed/": "*"}) once an embed route exists
     app.state.pf = AppState(settings, db, Storage(settings.data_dir),
-                            FailedAuthLimiter(settings.limits.failed_auth_per_minute))
+                            FailedAuthLimiter(settings.limits.failed_auth_per_minute),
+                            ticket_key=tickets.load_key(settings.data_dir), header_policy=policy)
+    install_log_redaction()
+    # The last added runs first: security headers on every response, CORS, then the token-in-URL guard.
+    app.add_middleware(TokenInUrlGuard)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["*"])
+    app.add_middleware(SecurityHeaders, policy=policy)
     app.add_exception_handler(problems.Problem, problems.on_problem)
     app.add_exception_handler(StarletteHTTPException, problems.on_http)
     app.add_exception_handler(RequestValidationError, problems.on_validation)

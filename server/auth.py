@@ -63,6 +63,7 @@ class Principal:
     owner_id: str
     name: str
     role: str
+    token_id: str = ""  # the token this caller authenticated with (tickets are bound to it)
 
     @property
     def operator(self) -> bool:
@@ -90,6 +91,11 @@ class FailedAuthLimiter:
             self.failures[key].append(time.monotonic())
 
 
+def bearer(header: str) -> str:
+    """The secret of an `Authorization: Bearer <secret>` header value, or ""."""
+    return header[7:].strip() if header.lower().startswith("bearer ") else ""
+
+
 async def authenticate(request: Request) -> Principal:
     """FastAPI dependency: the caller's Principal, or 401 problem. Async so that a cached token costs no
     threadpool hop (every API call passes through here); a cache miss reads the database in the pool."""
@@ -98,12 +104,8 @@ async def authenticate(request: Request) -> Principal:
     if state.auth_limiter.blocked(client):
         raise Problem(429, "Too many failed authentications; wait a minute.", "RATE_LIMITED",
                       headers={"Retry-After": "60"})
-    header = request.headers.get("authorization", "")
-    secret = header[7:].strip() if header.lower().startswith("bearer ") else None
-    if secret is None:
-        # EventSource and WebSocket clients cannot set headers.
-        secret = request.query_params.get("access_token")
-    if not secret:
+    secret = bearer(request.headers.get("authorization", ""))
+    if not secret:  # only ever from the header: a token in a URL is refused (server.security.TokenInUrlGuard)
         state.auth_limiter.fail(client)
         raise Problem(401, "Missing bearer token.", "UNAUTHORIZED",
                       "Send 'Authorization: Bearer <token>'; create one with `photofield token create NAME`.",
@@ -162,7 +164,7 @@ def _lookup_db(db: Database, key: str) -> Principal | None:
         if row is None:
             return None
         token, owner = row
-        return Principal(owner.id, owner.name, owner.role)
+        return Principal(owner.id, owner.name, owner.role, token.id)
 
 
 def require_operator(p: Principal) -> None:

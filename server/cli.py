@@ -35,6 +35,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
     import uvicorn
 
     from server.app import create_app
+    from server.security import uvicorn_log_config
 
     settings = _settings(data)
     app_ = create_app(settings)  # migrates the database before workers start
@@ -51,7 +52,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
             p.terminate()
 
     try:
-        uvicorn.run(app_, host=host, port=port, log_level="info", ws="websockets")
+        # the access log and the WebSocket lines go through RedactSecrets: no token or ticket is written
+        uvicorn.run(app_, host=host, port=port, log_level="info", ws="websockets", log_config=uvicorn_log_config())
     finally:
         stop()
         for p in procs:

@@ -54,8 +54,12 @@ async def on_validation(_: Request, exc: RequestValidationError) -> JSONResponse
     return problem_response(422, "The request is not valid.", "VALIDATION_ERROR", errors=errors)
 
 
-async def on_unhandled(_: Request, exc: Exception) -> JSONResponse:
+async def on_unhandled(request: Request, exc: Exception) -> JSONResponse:
     import logging
 
     logging.getLogger("photofield.server").exception("unhandled error")
-    return problem_response(500, "An unexpected error occurred.", "INTERNAL", "Report the request time and path.")
+    # This answer is made outside the middleware stack, so it adds the security headers itself.
+    policy = getattr(getattr(request.app.state, "pf", None), "header_policy", None)
+    headers = policy.as_dict(request.url.path) if policy else None
+    return problem_response(500, "An unexpected error occurred.", "INTERNAL", "Report the request time and path.",
+                            headers=headers)

@@ -32,6 +32,13 @@ class SceneCreate(BaseModel):
     name: str = Field(default="", max_length=200)
 
 
+TicketScope = TypeAliasType("TicketScope", Literal["stream", "events"])
+
+
+class TicketCreate(BaseModel):
+    scope: TicketScope
+
+
 class UploadCreate(BaseModel):
     name: str = Field(max_length=255, min_length=1)
     size: int = Field(ge=1)
@@ -240,6 +247,13 @@ class Job(Body):
 class JobList(Body):
     items: list[Job]
     total: int
+
+
+class Ticket(Body):
+    ticket: str
+    expires_at: DateTime
+    job_id: str
+    scope: TicketScope
 
 
 class Artifact(Body):

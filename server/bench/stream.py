@@ -29,9 +29,9 @@ def _orbit(c2w: np.ndarray, angle: float) -> list[float]:
 async def _measure(url: str, token: str, job_id: str, c2w: np.ndarray, frames: int, w: int, h: int) -> dict:
     import websockets
 
-    ws_url = url.replace("http://", "ws://") + f"/api/v1/jobs/{job_id}/stream?access_token={token}"
+    ws_url = url.replace("http://", "ws://") + f"/api/v1/jobs/{job_id}/stream"
     times = []
-    async with websockets.connect(ws_url, max_size=None) as ws:
+    async with websockets.connect(ws_url, max_size=None, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
         for i in range(frames + 3):  # the first frames load the checkpoint: not counted
             t0 = time.perf_counter()
             await ws.send(json.dumps({"pose": _orbit(c2w, i * 0.05), "w": w, "h": h, "fov": 40, "seq": i}))

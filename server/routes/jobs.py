@@ -7,8 +7,8 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import PlainTextResponse, Response, StreamingResponse
 
-from server import schemas
-from server.deps import CurrentUser, PageDep, SessionDep, StateDep
+from server import schemas, tickets
+from server.deps import CurrentUser, EventsViewer, PageDep, SessionDep, StateDep
 from server.routes.ops import validate_options
 from server.services import jobs
 from server.services.common import ensure_job
@@ -55,11 +55,12 @@ def retry_job(job_id: str, p: CurrentUser, st: StateDep) -> schemas.Job:
 
 @router.get("/jobs/{job_id}/events", operation_id="jobEvents", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}}}, 401: {}, 404: {}})
-async def job_events(job_id: str, request: Request, p: CurrentUser, st: StateDep,
+async def job_events(job_id: str, request: Request, p: EventsViewer, st: StateDep,
                      last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None,
                      last_event_query: Annotated[str | None, Query(alias="last_event_id",
                                                                    include_in_schema=False)] = None) -> Response:
-    """Resumes after the Last-Event-ID header (EventSource sends it on reconnect) or the query parameter."""
+    """Resumes after the Last-Event-ID header (EventSource sends it on reconnect) or the query parameter.
+    Authenticated by the Authorization header, or by `?ticket=` (an `events` ticket for this job)."""
     ensure_job(st.db, p, job_id)
     try:
         after = int(last_event_id or last_event_query or 0)
@@ -68,6 +69,18 @@ async def job_events(job_id: str, request: Request, p: CurrentUser, st: StateDep
     return StreamingResponse(jobs.event_stream(st, job_id, after, request.is_disconnected),
                              media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+@router.post("/jobs/{job_id}/tickets", operation_id="createTicket", status_code=201,
+             responses={401: {}, 404: {}, 422: {}})
+def create_ticket(job_id: str, body: schemas.TicketCreate, p: CurrentUser, st: StateDep,
+                  response: Response) -> schemas.Ticket:
+    """A 60-second, read-only ticket for one job's stream or events, to put in the URL of a WebSocket or an
+    EventSource instead of the bearer token (which only ever travels in the Authorization header)."""
+    ensure_job(st.db, p, job_id)
+    issued = tickets.issue(st.ticket_key, p, job_id, body.scope)
+    response.headers["Cache-Control"] = "no-store"
+    return schemas.Ticket(ticket=issued.ticket, expires_at=issued.expires_at, job_id=job_id, scope=issued.scope)
 
 
 @router.get("/jobs/{job_id}/log", operation_id="jobLog", response_class=PlainTextResponse,

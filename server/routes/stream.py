@@ -15,6 +15,7 @@ import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.app import AppState
+from server.auth import bearer
 from server.deps import StateDep
 from server.problems import Problem
 from server.render import _checkpoint_stamp, parse_pose, render_frame
@@ -23,16 +24,13 @@ from server.services.common import stream_access
 router = APIRouter(tags=["artifacts"])
 
 
-def _token(websocket: WebSocket) -> str:
-    auth = websocket.headers.get("authorization", "")
-    if auth.lower().startswith("bearer "):
-        return auth[7:].strip()
-    return websocket.query_params.get("access_token") or ""
-
-
 @router.websocket("/jobs/{job_id}/stream")
 async def stream(websocket: WebSocket, job_id: str, st: StateDep):
-    close_code, method = stream_access(st, _token(websocket), job_id)
+    """Authenticated by the Authorization header, or (browsers) by `?ticket=`, a `stream` ticket for this job
+    from POST /api/v1/jobs/{job_id}/tickets. A token in the URL (`?access_token=`) is refused with 4401."""
+    token = bearer(websocket.headers.get("authorization", ""))
+    ticket = websocket.query_params.get("ticket") or ""
+    close_code, method = await asyncio.to_thread(stream_access, st, job_id, token, ticket)
     if close_code is not None:
         await websocket.close(code=close_code)
         return

@@ -8,6 +8,7 @@ from typing import Any
 from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
+from server import tickets
 from server.app import AppState
 from server.auth import Principal, lookup
 from server.problems import Problem
@@ -62,10 +63,18 @@ def paged(s: Session, q: Select, order_by: Any, page: Page) -> tuple[list[Any], 
     return list(rows), int(total or 0)
 
 
-def stream_access(st: AppState, token: str, job_id: str) -> tuple[int | None, str]:
-    """For a WebSocket, which cannot answer a problem: (None, the job's method) when the token may see the
-    job, else the close code (4401 without a valid token, 4404 for a job it may not see) and ""."""
-    principal = lookup(st.db, token) if token else None
+def stream_access(st: AppState, job_id: str, token: str = "", ticket: str = "") -> tuple[int | None, str]:
+    """For a WebSocket, which cannot answer a problem: (None, the job's method) when the bearer token (from
+    the header) or else the `stream` ticket for this job may see the job; else the close code (4401 without
+    a valid token or ticket, 4404 for a job it may not see) and ""."""
+    principal = None
+    if token:
+        principal = lookup(st.db, token)
+    elif ticket:
+        try:
+            principal = tickets.principal(st.db, tickets.verify(st.ticket_key, ticket, job_id, "stream"))
+        except tickets.TicketError:
+            principal = None
     with st.db.session() as s:
         job = s.get(Job, job_id)
         allowed = principal is not None and job is not None and (

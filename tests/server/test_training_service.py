@@ -45,7 +45,11 @@ def run_job(c: httpx.Client, scene_id: str, method: str, options: dict, timeout:
 async def stream_one_frame(url: str, token: str, job_id: str, pose: list[float]) -> tuple[dict, bytes]:
     import websockets
 
-    ws_url = url.replace("http://", "ws://") + f"/api/v1/jobs/{job_id}/stream?access_token={token}"
+    # As the browser does: a short-lived ticket from the header-authenticated POST, never the token, in the URL.
+    r = httpx.post(f"{url}/api/v1/jobs/{job_id}/tickets", json={"scope": "stream"},
+                   headers={"Authorization": f"Bearer {token}"}, timeout=60)
+    assert r.status_code == 201, r.text
+    ws_url = url.replace("http://", "ws://") + f"/api/v1/jobs/{job_id}/stream?ticket={r.json()['ticket']}"
     async with websockets.connect(ws_url) as ws:
         await ws.send(json.dumps({"pose": pose, "w": 96, "h": 72, "fov": 40, "seq": 1}))
         await ws.send(json.dumps({"pose": pose, "w": 128, "h": 96, "fov": 40, "seq": 2}))

@@ -124,11 +124,24 @@ export function artifactUrl(jobId: string, name: string): string {
   return `/api/v1/jobs/${encodeURIComponent(jobId)}/artifacts/${name.split("/").map(encodeURIComponent).join("/")}`;
 }
 
-/** ws(s)://host/api/v1/jobs/{id}/stream?access_token=… (WebSocket cannot send headers). */
-export function streamUrl(jobId: string): string {
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const t = getToken() ?? "";
-  return `${proto}//${location.host}/api/v1/jobs/${encodeURIComponent(jobId)}/stream?access_token=${encodeURIComponent(t)}`;
+export type Ticket = Schemas["Ticket"];
+export type TicketScope = Schemas["TicketScope"];
+
+/** A short-lived ticket for one job's stream or events (POST /api/v1/jobs/{id}/tickets, by the header):
+ * what goes in a WebSocket's or an EventSource's URL, which cannot carry headers. The token never does. */
+export function getTicket(jobId: string, scope: TicketScope): Promise<Ticket> {
+  return ok(api.POST("/api/v1/jobs/{job_id}/tickets", { params: { path: { job_id: jobId } }, body: { scope } }));
+}
+
+/** ws(s)://host/api/v1/jobs/{id}/stream?ticket=… for a `stream` ticket. */
+export function streamUrlFor(jobId: string, ticket: string, loc: { protocol: string; host: string } = location): string {
+  const proto = loc.protocol === "https:" ? "wss:" : "ws:";
+  return `${proto}//${loc.host}/api/v1/jobs/${encodeURIComponent(jobId)}/stream?ticket=${encodeURIComponent(ticket)}`;
+}
+
+/** A fresh ticket's stream URL (one per connection: tickets live 60 s and are checked when it opens). */
+export async function streamUrl(jobId: string): Promise<string> {
+  return streamUrlFor(jobId, (await getTicket(jobId, "stream")).ticket);
 }
 
 let infoCache: { token: string | null; p: Promise<Info> } | null = null;

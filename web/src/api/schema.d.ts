@@ -376,9 +376,37 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
-    "/api/v1/jobs/{job_id}/events": {
+    "/api/v1/jobs/{job_id}/tickets": {
         parameters: {
             query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * A 60-second read-only ticket for the job's stream or events, to use as ?ticket= instead of a token
+         * @description Authenticated by the Authorization header only. The ticket is bound to this job, its scope, the caller
+         *     and the token it was issued through; pass it as `?ticket=` to `WS /api/v1/jobs/{job_id}/stream`
+         *     (scope `stream`) or `GET /api/v1/jobs/{job_id}/events` (scope `events`). Get a new one for each
+         *     connection: it is checked when a connection opens.
+         */
+        post: operations["createTicket"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/jobs/{job_id}/events": {
+        parameters: {
+            query?: {
+                /** @description An `events` ticket for this job (POST /api/v1/jobs/{job_id}/tickets), for clients that cannot send the Authorization header */
+                ticket?: string;
+            };
             header?: {
                 "Last-Event-ID"?: string;
             };
@@ -661,6 +689,22 @@ export interface components {
             items: components["schemas"]["Job"][];
             total: number;
         };
+        /**
+         * @description stream: WS /jobs/{job_id}/stream; events: GET /jobs/{job_id}/events
+         * @enum {string}
+         */
+        TicketScope: "stream" | "events";
+        TicketCreate: {
+            scope: components["schemas"]["TicketScope"];
+        };
+        Ticket: {
+            /** @description opaque; pass it as ?ticket= (it is not a bearer token) */
+            ticket: string;
+            /** Format: date-time */
+            expires_at: string;
+            job_id: string;
+            scope: components["schemas"]["TicketScope"];
+        };
         Artifact: {
             name: string;
             bytes: number;
@@ -690,6 +734,8 @@ export interface components {
                 [key: string]: {
                     queued?: number;
                     running?: number;
+                    /** @description messages waiting in the queue backend */
+                    messages?: number;
                 };
             };
         };
@@ -1320,9 +1366,42 @@ export interface operations {
             429: components["responses"]["Problem"];
         };
     };
-    jobEvents: {
+    createTicket: {
         parameters: {
             query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["TicketCreate"];
+            };
+        };
+        responses: {
+            /** @description Ticket */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Ticket"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    jobEvents: {
+        parameters: {
+            query?: {
+                /** @description An `events` ticket for this job (POST /api/v1/jobs/{job_id}/tickets), for clients that cannot send the Authorization header */
+                ticket?: string;
+            };
             header?: {
                 "Last-Event-ID"?: string;
             };

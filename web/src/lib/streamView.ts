@@ -55,18 +55,27 @@ export class StreamView {
       if (this.mode === "http" && this.opts.live?.() && !this.moving && !this.sched.inflight) this.requestFrame();
       this.drawHud();
     }, 2500);
-    this.connect();
+    void this.connect();
   }
 
   get frames(): number {
     return this.sched.drawn;
   }
 
-  private connect(): void {
+  private async connect(): Promise<void> {
     if (this.closed) return;
     let opened = false;
+    let url: string;
     try {
-      this.ws = new WebSocket(streamUrl(this.opts.jobId));
+      url = await streamUrl(this.opts.jobId); // a fresh ticket: the token never goes in a URL
+    } catch (err) {
+      const e = err as Error & { code?: string };
+      this.useHttp(`no stream ticket (${[e.code, e.message].filter(Boolean).join(": ")})`);
+      return;
+    }
+    if (this.closed) return;
+    try {
+      this.ws = new WebSocket(url);
     } catch {
       this.useHttp("WebSocket unavailable");
       return;
@@ -108,7 +117,7 @@ export class StreamView {
         return;
       }
       this.wsRetries += 1;
-      setTimeout(() => this.connect(), 800);
+      setTimeout(() => void this.connect(), 800);
     };
   }
 
