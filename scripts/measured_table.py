@@ -25,6 +25,7 @@ END = "<!-- end of measured table -->"
 
 SUITE = f"{BENCH}/suites/speed-accuracy.csv"
 NERF = f"{BENCH}/nerf-quiet/nerf_bench.csv"
+GAUSSIANS = f"{BENCH}/gaussians-quiet/gaussians_bench.csv"
 STABILITY = f"{BENCH}/stability/stability.csv"
 SFM = f"{BENCH}/sfm/sfm_bench.csv"
 LOAD = f"{BENCH}/load/load.csv"
@@ -34,8 +35,8 @@ TARGETS = f"{BENCH}/suites/speed-accuracy.json"
 NAMES = {"nerf_synthetic_lego": "lego", "ngp_fox": "fox", "dtu_scan65": "DTU 65"}
 # (file, dataset, method, preset): one row each, in this order
 HEADLINES = [
-    (SUITE, "nerf_synthetic_lego", "gaussians", "preview"),
-    (SUITE, "nerf_synthetic_lego", "gaussians", "balanced"),
+    (GAUSSIANS, "nerf_synthetic_lego", "gaussians", "preview"),
+    (GAUSSIANS, "nerf_synthetic_lego", "gaussians", "balanced"),
     (SUITE, "nerf_synthetic_lego", "gaussians", "quality"),
     (SUITE, "nerf_synthetic_lego", "gaussians", "auto"),
     (SUITE, "ngp_fox", "gaussians", "balanced"),
@@ -70,8 +71,10 @@ def mb(value: str) -> str:
 def reconstruction_rows() -> list[str]:
     out = []
     for path, dataset, method, preset in HEADLINES:
-        if path == NERF:  # the per-method benchmark has no dataset column: it runs on lego alone
+        if path == NERF:  # the per-method benchmarks have no dataset column: they run on lego alone
             r = one(path, preset=preset)
+        elif path == GAUSSIANS:
+            r = one(path, name=preset)
         else:
             r = one(path, dataset=dataset, method=method, preset=preset, status="succeeded")
         out.append(f"| {NAMES[dataset]} | {method} · {preset} | {float(r['psnr']):.2f} dB | "
