@@ -20,8 +20,24 @@ info:
 
     **Server-sent events** (`GET /api/v1/jobs/{job_id}/events`): each stored event is sent with `id:` (resume
     with `Last-Event-ID`), `event:` one of `state`, `stage`, `progress` (the current stage's own fraction),
-    `warning`, `log`, and JSON `data:`. After each batch an `event: job` carries the full Job; `event: end`
+    `warning`, `log`, `webhook` (one per delivery try, see below), and JSON `data:`. After each batch an `event: job` carries the full Job; `event: end`
     closes the stream once the job is finished.
+
+    **Webhooks**: a job created with `callback_url` has the Job document POSTed to it (JSON) on each terminal
+    transition (`succeeded`, `failed`, `canceled`; a retried job that ends again is delivered again). Headers:
+    `Photofield-Event: job.<state>`, `Photofield-Delivery: <id>` (the same on every try of one delivery:
+    delivery is at least once, dedupe on it), `Photofield-Attempt: <n>` and
+    `Photofield-Signature: t=<unix seconds>,v1=<hex>` where hex is HMAC-SHA256 of `<t>.<body>` keyed with the
+    deployment's signing secret (one per deployment: `PHOTOFIELD_WEBHOOK_SECRET`, else generated once into the
+    data folder; `photofield webhook-secret` prints it). Check the signature over the raw body and reject old
+    timestamps. A 2xx answer delivers; anything else, a redirect (none is followed) or no answer within the
+    timeout (10 s) is retried after 1, 2, 4, 8 s: 5 tries in all (the defaults; the deployment may set
+    others). Every try is listed by `GET /api/v1/jobs/{job_id}/deliveries`
+    and sent as a `webhook` event (`delivery_id`, `event`, `attempt`, `outcome`: `delivered`, `retrying` or
+    `failed`, `status_code`, `reason`, `duration_ms`, `next_attempt_at`). The URL must be http(s) and its host
+    must resolve only to public addresses, checked at creation (else 422 `CALLBACK_URL_REFUSED`) and again
+    before each try, which connects to the checked address; loopback, private, link-local and other
+    non-public targets are allowed only where the deployment sets `PHOTOFIELD_ALLOW_PRIVATE_CALLBACKS`.
 
     **Live frames** (`WS /api/v1/jobs/{job_id}/stream`, authenticated by the Authorization header or
     `?ticket=` with a `stream` ticket for the job, else closed with 4401; 4404 for a job the caller may not
@@ -334,6 +350,18 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/deliveries:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [jobs]
+      summary: The job's webhook deliveries (one per terminal transition, oldest first) with every try
+      operationId: listDeliveries
+      responses:
+        "200": {description: Deliveries, content: {application/json: {schema: {$ref: "#/components/schemas/WebhookDeliveryList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/tickets:
     parameters: [{$ref: "#/components/parameters/JobId"}]
     post:
@@ -592,6 +620,7 @@ components:
         method: {type: string, enum: [sfm, gaussians, nerf]}
         preset: {type: string, default: balanced}
         options: {type: object, additionalProperties: true}
+        callback_url: {type: string, format: uri, maxLength: 2048, description: "POSTed the Job document on each terminal state (see Webhooks); 422 CALLBACK_URL_REFUSED unless http(s) to a public host"}
     JobError:
       type: object
       required: [code, message]
@@ -622,12 +651,40 @@ components:
         metrics: {type: object, additionalProperties: true}
         warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
         error: {oneOf: [{$ref: "#/components/schemas/JobError"}, {type: "null"}]}
+        callback_url: {type: string, format: uri, description: "where terminal states are POSTed; absent when none"}
     JobList:
       type: object
       required: [items, total]
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Job"}}
         total: {type: integer}
+    WebhookAttempt:
+      type: object
+      required: [attempt, at, status_code, error, duration_ms]
+      properties:
+        attempt: {type: integer, minimum: 1}
+        at: {type: string, format: date-time}
+        status_code: {type: [integer, "null"], description: "the receiver's answer; null when none came"}
+        error: {type: [string, "null"], description: "why the try failed; null when it delivered"}
+        duration_ms: {type: number}
+    WebhookDelivery:
+      type: object
+      required: [id, job_id, event, url, status, attempts, created_at, next_attempt_at, delivered_at]
+      properties:
+        id: {type: string, description: "sent as Photofield-Delivery on every try"}
+        job_id: {type: string}
+        event: {type: string, enum: [job.succeeded, job.failed, job.canceled]}
+        url: {type: string}
+        status: {type: string, enum: [pending, succeeded, failed], description: "failed: every try was used"}
+        attempts: {type: array, items: {$ref: "#/components/schemas/WebhookAttempt"}}
+        created_at: {type: string, format: date-time}
+        next_attempt_at: {type: [string, "null"], format: date-time}
+        delivered_at: {type: [string, "null"], format: date-time}
+    WebhookDeliveryList:
+      type: object
+      required: [items]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/WebhookDelivery"}}
     TicketScope: {type: string, enum: [stream, events], description: "stream: WS /jobs/{job_id}/stream; events: GET /jobs/{job_id}/events"}
     TicketCreate:
       type: object

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 from fastapi import FastAPI
@@ -14,6 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from server import problems, tickets
 from server.auth import FailedAuthLimiter
 from server.security import HeaderPolicy, SecurityHeaders, TokenInUrlGuard, install_log_redaction
+from worker.runtime import webhooks
 from worker.settings import REPO_ROOT, Settings, get_settings
 from worker.storage import Storage
 from worker.store import Database
@@ -39,8 +41,19 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     db = Database(settings.db_url)
     if migrate:
         db.migrate()
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI):
+        # Webhook deliveries are sent from the API process, which every deployment runs (workers only write
+        # them, with the job's terminal transition): worker/runtime/webhooks.py.
+        sweeper = webhooks.Sweeper(settings, db).start()
+        try:
+            yield
+        finally:
+            sweeper.stop()
+
     app = FastAPI(title="Photofield API", version="1.0.0", docs_url="/api/docs", redoc_url=None,
-                  openapi_url="/api/openapi.json")
+                  openapi_url="/api/openapi.json", lifespan=lifespan)
     policy = HeaderPolicy()  # HeaderPolicy(framing={"/embed/": "*"}) once an embed route exists
     app.state.pf = AppState(settings, db, Storage(settings.data_dir),
                             FailedAuthLimiter(settings.limits.failed_auth_per_minute),

@@ -1,4 +1,4 @@
-"""The `photofield` command: serve, worker, reconstruct, bench, token."""
+"""The `photofield` command: serve, worker, reconstruct, bench, token, webhook-secret."""
 
 from __future__ import annotations
 
@@ -199,6 +199,14 @@ def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | spee
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     typer.echo(json.dumps(result, indent=1, default=str)[:4000])
+
+
+@app.command("webhook-secret")
+def webhook_secret(data: Path | None = typer.Option(None, help="Data folder")):
+    """Print the secret that signs webhook deliveries (PHOTOFIELD_WEBHOOK_SECRET, else the data folder's)."""
+    from worker.runtime.webhooks import signing_secret
+
+    typer.echo(signing_secret(_settings(data)))
 
 
 @token_app.command("create")

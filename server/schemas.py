@@ -49,6 +49,7 @@ class JobCreate(BaseModel):
     method: Method
     preset: str = "balanced"
     options: dict[str, Any] = Field(default_factory=dict)
+    callback_url: str | None = Field(default=None, max_length=2048)
 
 
 # ------------------------------------------------------------------------------------------------- errors
@@ -242,11 +243,36 @@ class Job(Body):
     metrics: dict[str, Any] | MISSING = MISSING
     warnings: list[Warning] | MISSING = MISSING
     error: JobError | None | MISSING = MISSING
+    callback_url: str | MISSING = MISSING
 
 
 class JobList(Body):
     items: list[Job]
     total: int
+
+
+class WebhookAttempt(Body):
+    attempt: int
+    at: DateTime
+    status_code: int | None
+    error: str | None
+    duration_ms: Number
+
+
+class WebhookDelivery(Body):
+    id: str
+    job_id: str
+    event: Literal["job.succeeded", "job.failed", "job.canceled"]
+    url: str
+    status: Literal["pending", "succeeded", "failed"]
+    attempts: list[WebhookAttempt]
+    created_at: DateTime
+    next_attempt_at: DateTime | None
+    delivered_at: DateTime | None
+
+
+class WebhookDeliveryList(Body):
+    items: list[WebhookDelivery]
 
 
 class Ticket(Body):

@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -44,6 +44,15 @@ class Settings(BaseSettings):
     cancel_grace_seconds: float = 5.0  # cooperative stop, then SIGTERM, then SIGKILL after as long again
     job_memory_bytes: int | None = None  # address-space budget of a job's process (None: 80% of RAM)
     cors_origins: list[str] = Field(default_factory=list)  # CORS off by default
+    # Webhooks (worker/runtime/webhooks.py). One signing secret per deployment: this, else a random one
+    # made once in DATA_DIR/webhook.key (`photofield webhook-secret` prints it); receivers verify with it.
+    webhook_secret: SecretStr | None = None
+    allow_private_callbacks: bool = False  # let callback_url reach loopback, private, link-local hosts
+    webhook_max_attempts: int = 5  # tries per terminal transition, then the delivery is failed
+    webhook_backoff_seconds: float = 1.0  # wait after the first failed try; doubles after each one
+    webhook_backoff_max_seconds: float = 300.0
+    webhook_timeout_seconds: float = 10.0  # connect + answer, per try
+    webhook_sweep_seconds: float = 1.0  # how often the API process sends due deliveries (0: never)
     limits: Limits = Field(default_factory=Limits)
 
     @property

@@ -1,4 +1,4 @@
-"""Jobs: create, list, read, follow (SSE), cancel, retry, delete, log."""
+"""Jobs: create, list, read, follow (SSE), cancel, retry, delete, log, webhook deliveries."""
 
 from __future__ import annotations
 
@@ -69,6 +69,12 @@ async def job_events(job_id: str, request: Request, p: EventsViewer, st: StateDe
     return StreamingResponse(jobs.event_stream(st, job_id, after, request.is_disconnected),
                              media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+@router.get("/jobs/{job_id}/deliveries", operation_id="listDeliveries", responses={401: {}, 404: {}})
+def list_deliveries(job_id: str, p: CurrentUser, st: StateDep) -> schemas.WebhookDeliveryList:
+    """The job's webhook deliveries (one per terminal transition, oldest first), each with every try."""
+    return jobs.list_deliveries(st, p, job_id)
 
 
 @router.post("/jobs/{job_id}/tickets", operation_id="createTicket", status_code=201,

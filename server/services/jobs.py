@@ -1,5 +1,5 @@
 """Jobs: create (queued on the pool of its method), list, read, cancel, retry, delete; their events as
-server-sent events and their log as text."""
+server-sent events, their log as text and their webhook deliveries."""
 
 from __future__ import annotations
 
@@ -17,12 +17,16 @@ from server.auth import Principal
 from server.problems import Problem
 from server.services.common import Page, ensure_job, ensure_scene, owned_job, owned_scene, paged, visible
 from worker.runtime import jobs as jobstate
-from worker.runtime import queue
-from worker.store import Image, Job, JobEvent, utcnow
+from worker.runtime import queue, webhooks
+from worker.store import Image, Job, JobEvent, WebhookDelivery, utcnow
 
 PRESETS = ("preview", "balanced", "quality", "auto")
 ACTIVE = ("queued", "running")
 OptionsValidator = Callable[[str, dict[str, Any]], dict[str, Any]]
+
+
+CALLBACK_HINT = ("Give an http(s) URL whose host resolves only to public addresses. Loopback, private and "
+                 "link-local targets are refused unless the deployment sets PHOTOFIELD_ALLOW_PRIVATE_CALLBACKS.")
 
 
 def _iso(d) -> str | None:
@@ -30,12 +34,17 @@ def _iso(d) -> str | None:
 
 
 def job_out(job: Job) -> schemas.Job:
-    return schemas.Job(
-        id=job.id, scene_id=job.scene_id, method=job.method, preset=job.preset, options=job.options or {},
-        state=job.state, stage=job.stage, progress=float(min(1.0, max(0.0, job.progress or 0.0))),
-        eta_seconds=job.eta_seconds, attempts=job.attempts, cancel_requested=bool(job.cancel_requested),
-        worker_id=job.worker_id, created_at=_iso(job.created_at), started_at=_iso(job.started_at),
-        finished_at=_iso(job.finished_at), metrics=job.metrics or {}, warnings=job.warnings or [], error=job.error)
+    # the same document a webhook delivery carries (worker/runtime/jobs.py builds both)
+    return schemas.Job(**jobstate.document(job))
+
+
+def check_callback(st: AppState, url: str) -> None:
+    """422 CALLBACK_URL_REFUSED unless the URL may be called back (worker/runtime/webhooks.py)."""
+    try:
+        webhooks.check_target(url, st.settings.allow_private_callbacks)
+    except webhooks.TargetRefused as e:
+        raise Problem(422, f"The callback_url is refused: {e.reason}.", "CALLBACK_URL_REFUSED",
+                      CALLBACK_HINT) from None
 
 
 def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreate,
@@ -46,6 +55,8 @@ def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreat
     if body.preset not in PRESETS:
         raise Problem(422, f"Unknown preset {body.preset!r}; one of {', '.join(PRESETS)}.", "VALIDATION_ERROR")
     options = validate_options(body.method, body.options)
+    if body.callback_url is not None:
+        check_callback(st, body.callback_url)
     with st.db.session() as s:
         owned_scene(s, p, scene_id)
         n_images = s.scalar(select(func.count(Image.id)).where(Image.scene_id == scene_id))
@@ -56,7 +67,8 @@ def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreat
             raise Problem(429, f"You have {active} jobs queued or running (the limit).", "RATE_LIMITED",
                           "Wait for a job to finish or cancel one.")
         job = Job(scene_id=scene_id, owner_id=p.owner_id, method=body.method, preset=body.preset, options=options,
-                  pool=queue.pool_for(body.method), state="queued", created_at=utcnow(), metrics={}, warnings=[])
+                  pool=queue.pool_for(body.method), state="queued", created_at=utcnow(), metrics={}, warnings=[],
+                  callback_url=body.callback_url)
         s.add(job)
         s.flush()
         jobstate.add_event(s, job.id, "state", {"state": "queued"})
@@ -124,6 +136,19 @@ def job_log(st: AppState, p: Principal, job_id: str) -> str:
     if path.exists():
         text += "\n--- process output ---\n" + path.read_text(errors="replace")[-200_000:]
     return text
+
+
+def list_deliveries(st: AppState, p: Principal, job_id: str) -> schemas.WebhookDeliveryList:
+    """The job's webhook deliveries, oldest first, each with its tries."""
+    with st.db.session() as s:
+        owned_job(s, p, job_id)
+        rows = s.scalars(select(WebhookDelivery).where(WebhookDelivery.job_id == job_id)
+                         .order_by(WebhookDelivery.created_at, WebhookDelivery.id)).all()
+        items = [schemas.WebhookDelivery(
+            id=d.id, job_id=d.job_id, event=d.event, url=d.url, status=d.status, attempts=d.attempts or [],
+            created_at=_iso(d.created_at), next_attempt_at=_iso(d.next_attempt_at),
+            delivered_at=_iso(d.delivered_at)) for d in rows]
+    return schemas.WebhookDeliveryList(items=items)
 
 
 def _events_after(st: AppState, job_id: str, after: int) -> tuple[list[JobEvent], schemas.Job | None, bool]:

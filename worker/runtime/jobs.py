@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
+from worker.runtime import webhooks
 from worker.store import Database, Job, JobEvent, utcnow
 from worker.store.db import aware
 
@@ -32,6 +33,26 @@ def add_event(s: Session, job_id: str, kind: str, data: dict[str, Any]) -> None:
     s.add(JobEvent(job_id=job_id, ts=utcnow(), kind=kind, data=data))
 
 
+def _iso(d) -> str | None:
+    return d.isoformat() if d else None
+
+
+def document(job: Job) -> dict[str, Any]:
+    """The Job document of the API (GET /api/v1/jobs/{id}) as plain JSON values: what the server answers
+    and what a webhook delivery carries. Times are the stored ones; `callback_url` only when set."""
+    doc: dict[str, Any] = {
+        "id": job.id, "scene_id": job.scene_id, "method": job.method, "preset": job.preset,
+        "options": job.options or {}, "state": job.state, "stage": job.stage,
+        "progress": float(min(1.0, max(0.0, job.progress or 0.0))), "eta_seconds": job.eta_seconds,
+        "attempts": job.attempts, "cancel_requested": bool(job.cancel_requested), "worker_id": job.worker_id,
+        "created_at": _iso(job.created_at), "started_at": _iso(job.started_at),
+        "finished_at": _iso(job.finished_at), "metrics": job.metrics or {}, "warnings": job.warnings or [],
+        "error": job.error}
+    if job.callback_url:
+        doc["callback_url"] = job.callback_url
+    return doc
+
+
 def _set_state(s: Session, job: Job, new: str, **fields: Any) -> None:
     if new not in ALLOWED[job.state]:
         raise TransitionError(f"job {job.id}: {job.state} -> {new} not allowed")
@@ -40,6 +61,12 @@ def _set_state(s: Session, job: Job, new: str, **fields: Any) -> None:
     for k, v in fields.items():
         setattr(job, k, v)
     add_event(s, job.id, "state", {"state": new, "from": old, "error": job.error})
+    if new in TERMINAL and job.callback_url:
+        # The delivery is written with the transition (the same transaction): every terminal transition,
+        # whoever makes it (the worker, the reaper, a cancel), gets exactly one, sent later by a sweeper.
+        s.flush()
+        s.refresh(job)  # the document as GET /jobs/{id} will read it (the stored times)
+        webhooks.enqueue(s, job.id, job.callback_url, new, document(job))
 
 
 def claim(db: Database, job_id: str, worker_id: str, lease_seconds: float) -> Job | None:

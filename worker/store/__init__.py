@@ -11,8 +11,9 @@ from worker.store.models import (
     Scene,
     Token,
     Upload,
+    WebhookDelivery,
     WorkerRow,
 )
 
 __all__ = ["Database", "utcnow", "Base", "Owner", "Token", "Scene", "Image", "Job", "JobEvent", "Artifact",
-           "WorkerRow", "Upload"]
+           "WorkerRow", "Upload", "WebhookDelivery"]

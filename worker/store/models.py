@@ -83,6 +83,7 @@ class Job(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
     warnings: Mapped[list[Any]] = mapped_column(default=list)
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    callback_url: Mapped[str | None] = mapped_column(String(2048))  # POSTed the job on each terminal state
 
     __table_args__ = (Index("ix_jobs_state_lease", "state", "lease_expires_at"),)
 
@@ -95,6 +96,27 @@ class JobEvent(Base):
     ts: Mapped[datetime]
     kind: Mapped[str] = mapped_column(String(20))  # state | stage | progress | warning | log | metrics
     data: Mapped[dict[str, Any]] = mapped_column(default=dict)
+
+
+class WebhookDelivery(Base):
+    """One terminal transition of a job to tell its callback_url about (an outbox row, written in the same
+    transaction as the transition), with every try made so far. worker/runtime/webhooks.py sends it."""
+
+    __tablename__ = "webhook_deliveries"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    event: Mapped[str] = mapped_column(String(40))  # job.succeeded | job.failed | job.canceled
+    url: Mapped[str] = mapped_column(String(2048))
+    payload: Mapped[dict[str, Any]] = mapped_column(default=dict)  # the job document at the transition
+    status: Mapped[str] = mapped_column(String(12), default="pending")  # pending | succeeded | failed
+    attempts: Mapped[list[Any]] = mapped_column(default=list)  # [{attempt, at, status_code, error, …}]
+    next_attempt_at: Mapped[datetime | None]
+    lease_expires_at: Mapped[datetime | None]  # a sender holds it until then
+    lease_token: Mapped[str | None] = mapped_column(String(32))
+    created_at: Mapped[datetime]
+    delivered_at: Mapped[datetime | None]
+
+    __table_args__ = (Index("ix_webhook_deliveries_due", "status", "next_attempt_at"),)
 
 
 class Artifact(Base):

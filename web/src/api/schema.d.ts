@@ -376,6 +376,25 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/jobs/{job_id}/deliveries": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        /** The job's webhook deliveries (one per terminal transition, oldest first) with every try */
+        get: operations["listDeliveries"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/jobs/{job_id}/tickets": {
         parameters: {
             query?: never;
@@ -649,6 +668,11 @@ export interface components {
             options?: {
                 [key: string]: unknown;
             };
+            /**
+             * Format: uri
+             * @description POSTed the Job document on each terminal state (see Webhooks); 422 CALLBACK_URL_REFUSED unless http(s) to a public host
+             */
+            callback_url?: string;
         };
         JobError: {
             code: string;
@@ -684,10 +708,48 @@ export interface components {
             };
             warnings?: components["schemas"]["Warning"][];
             error?: components["schemas"]["JobError"] | null;
+            /**
+             * Format: uri
+             * @description where terminal states are POSTed; absent when none
+             */
+            callback_url?: string;
         };
         JobList: {
             items: components["schemas"]["Job"][];
             total: number;
+        };
+        WebhookAttempt: {
+            attempt: number;
+            /** Format: date-time */
+            at: string;
+            /** @description the receiver's answer; null when none came */
+            status_code: number | null;
+            /** @description why the try failed; null when it delivered */
+            error: string | null;
+            duration_ms: number;
+        };
+        WebhookDelivery: {
+            /** @description sent as Photofield-Delivery on every try */
+            id: string;
+            job_id: string;
+            /** @enum {string} */
+            event: "job.succeeded" | "job.failed" | "job.canceled";
+            url: string;
+            /**
+             * @description failed: every try was used
+             * @enum {string}
+             */
+            status: "pending" | "succeeded" | "failed";
+            attempts: components["schemas"]["WebhookAttempt"][];
+            /** Format: date-time */
+            created_at: string;
+            /** Format: date-time */
+            next_attempt_at: string | null;
+            /** Format: date-time */
+            delivered_at: string | null;
+        };
+        WebhookDeliveryList: {
+            items: components["schemas"]["WebhookDelivery"][];
         };
         /**
          * @description stream: WS /jobs/{job_id}/stream; events: GET /jobs/{job_id}/events
@@ -1362,6 +1424,32 @@ export interface operations {
             401: components["responses"]["Problem"];
             404: components["responses"]["Problem"];
             409: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    listDeliveries: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Deliveries */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["WebhookDeliveryList"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
             422: components["responses"]["Problem"];
             429: components["responses"]["Problem"];
         };
