@@ -263,6 +263,7 @@ def run_reconstruct(input_path: Path, out_dir: Path, method: str, preset: str, o
         report["request_config"] = req
         report["machine"] = _SCORE
         report["engine"] = {"source_sha": engine, "commit": commit}
+        report["input"] = portable_path(report.get("input"))  # committed reports name no machine's folders
         (Path(out_dir) / "report.json").write_text(json.dumps(report, indent=1, default=str))
     metrics = _read(out_dir / "eval" / "metrics.json") or {}
     return {"report": report, "metrics": metrics, "wall_seconds": wall}
@@ -282,6 +283,16 @@ def run_or_reuse(run: bool, make_input: Callable[[], tuple[Path, str]], out_dir:
     inp, split = make_input()
     return run_reconstruct(inp, out_dir, method, preset, options, split, seed=seed, sfm_cache=sfm_cache,
                            reuse=False)
+
+
+def portable_path(path: str | None) -> str | None:
+    """A path under the datasets folder as `$PHOTOFIELD_DATASETS/...` (other paths unchanged)."""
+    if not path:
+        return path
+    try:
+        return "$PHOTOFIELD_DATASETS/" + str(Path(path).resolve().relative_to(datasets_dir().resolve()))
+    except ValueError:
+        return path
 
 
 def _read(p: Path) -> dict | None:
