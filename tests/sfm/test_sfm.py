@@ -59,7 +59,13 @@ def test_temple_output_contract(temple_run):
     assert rep["matcher"] == "exhaustive" and rep["mapper"] == "global"
     assert 0 < rep["mean_reproj_error"] < 1.0 and rep["components"] == [16]
     assert rep["seed"] == 0 and rep["options"]["max_features"] == PRESETS["balanced"].max_features
-    assert {"features", "matching", "mapping_global", "undistort"} <= set(rep["timings"])
+    assert {"features", "matching", "mapping_global", "intrinsics", "undistort"} <= set(rep["timings"])
+    # temple asks for its principal point (T = 45 > 13.8; 3 % of the width from the centre, the truth is
+    # 2.8 % off): refined; fixed at the centre the median rotation error is 0.83 deg
+    intr = rep["intrinsics"]
+    assert intr["principal_point"] == "refined" and intr["test"]["statistic"] > intr["test"]["limit"] > 13
+    assert all(c["plausible"] for c in intr["cameras"]) and intr["fixed"]["cameras"][0]["pp_offset"] == [0, 0]
+    assert rep["repeatability"]["seed"] == 0 and rep["repeatability"]["deterministic"] is True
     # PINHOLE cameras over undistorted images written under sfm/images, all train
     import cv2
 
@@ -89,6 +95,93 @@ def test_temple_output_contract(temple_run):
     assert any(m.startswith("extracting features") for m in msgs)
     assert any(m.startswith("matching") for m in msgs) and any(m.startswith("mapping") for m in msgs)
     assert msgs[-1] == "registered 16/16"
+
+
+def _as_reference(scene) -> dict[str, dict[str, np.ndarray]]:
+    """A scene's cameras as compare_to_gt's ground truth ({name: K, R, t}, world -> camera)."""
+    ref = {}
+    for c in scene.cameras:
+        R = c.c2w_np[:3, :3].T
+        ref[c.name] = {"K": np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1]]), "R": R,
+                       "t": -R @ c.c2w_np[:3, 3]}
+    return ref
+
+
+def test_temple_repeatable_three_runs(temple_run, tmp_path):
+    """Same images, options and seed (0): the same registered set and the same poses (within 1e-3 deg after
+    a Sim(3) alignment) three runs in a row. Before image ids were fixed to name order, the threaded
+    extractor numbered images as they finished, and runs drifted by up to 0.04 deg (and, now and then, into
+    another principal point / rotation trade-off, 1.4 deg from the truth)."""
+    import pycolmap
+
+    _, _, first, _ = temple_run
+    ref = _as_reference(first)
+    reports = []
+    for k in range(2):
+        tmp = tmp_path / f"run{k}"
+        ctx = ctx_for(tmp)
+        ing = ingest(TEMPLE, tmp / "ingest", IngestConfig(), ctx)
+        scene = run_sfm(ing, tmp / "sfm", PRESETS["balanced"], ctx)
+        assert {c.name for c in scene.cameras} == set(ref)
+        poses, focals = scene_poses(scene)
+        res = compare_to_gt(poses, ref, focals)
+        assert not res["missing"] and res["registered"] == len(ref)
+        assert res["rot_err_max_deg"] < 1e-3, res["rot_err_max_deg"]
+        assert res["centre_err_max_rel"] < 1e-5 and res["focal_err_median_rel"] < 1e-6
+        reports.append(json.loads((tmp / "sfm" / "report.json").read_text()))
+        db = pycolmap.Database.open(str(tmp / "sfm" / "database.db"))
+        try:  # image ids follow the names
+            ims = sorted(db.read_all_images(), key=lambda im: im.image_id)
+            assert [im.name for im in ims] == sorted(im.name for im in ims)
+        finally:
+            db.close()
+    a, b = reports
+    assert a["intrinsics"]["principal_point"] == b["intrinsics"]["principal_point"]
+    # threaded Ceres sums: focal and principal point agree to ~1e-5 px, k to ~1e-7 (not bitwise)
+    assert np.allclose(a["cameras"][0]["params"], b["cameras"][0]["params"], rtol=1e-6, atol=1e-6)
+
+
+def test_intrinsics_plausibility():
+    import pycolmap
+
+    from worker.sfm.intrinsics import assess_camera
+
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 1000.0, 640, 480)
+    assert assess_camera(cam, None, 0.1, 0.2)["plausible"]
+    assert assess_camera(cam, 1100.0, 0.1, 0.2)["plausible"]
+    bad_focal = assess_camera(cam, 1500.0, 0.1, 0.2)
+    assert not bad_focal["plausible"] and "EXIF prior" in bad_focal["why"][0]
+    cam.params = [1000.0, 320.0 + 0.15 * 640, 240.0, 0.0]
+    off = assess_camera(cam, None, 0.1, 0.2)
+    assert not off["plausible"] and off["pp_offset"] == [0.15, 0.0] and "principal point" in off["why"][0]
+
+
+def test_narrow_crop_keeps_the_principal_point_at_the_centre(tmp_path, datasets):
+    """A 560x420 crop of 16 dtu_scan65 views (a narrow field; the true principal point 12 px right of the
+    crop's centre): refined, it wandered 37 px right at a 0.3 % lower reprojection error (T = 3, under the
+    test's 13.8), and the median rotation error went from 0.67 to 1.5 deg. Now it stays fixed at the centre
+    and the report says why."""
+    import cv2
+
+    from worker.bench.sfm import load_dtu_cameras
+
+    dtu = datasets / "dtu_scan65"
+    up = tmp_path / "up"
+    up.mkdir()
+    for p in sorted((dtu / "image").glob("*.png"))[::2][:16]:
+        cv2.imwrite(str(up / p.name), cv2.imread(str(p))[90:90 + 420, 120:120 + 560])
+    ctx = ctx_for(tmp_path)
+    ing = ingest(up, tmp_path / "ingest", IngestConfig(), ctx)
+    scene = run_sfm(ing, tmp_path / "sfm", PRESETS["balanced"], ctx)
+    rep = json.loads((tmp_path / "sfm" / "report.json").read_text())
+    intr = rep["intrinsics"]
+    assert intr["principal_point"] == "fixed" and "too little" in intr["reason"], intr["reason"]
+    assert intr["test"]["statistic"] < intr["test"]["limit"] / 2
+    assert intr["refined"]["cameras"][0]["pp_offset"][0] > 0.03  # where it would have gone
+    f, cx, cy = rep["cameras"][0]["params"][:3]
+    assert (cx, cy) == (280.0, 210.0)
+    res = compare_to_gt(scene_poses(scene)[0], load_dtu_cameras(dtu / "cameras.npz"))
+    assert res["registered"] == 16 and res["rot_err_median_deg"] < 1.0, res["rot_err_median_deg"]
 
 
 def test_assign_split(temple_run):

@@ -44,7 +44,14 @@ class SfmConfig:
     camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model (one camera per device + resolution + focal)",
                                offered=False)
     refine_principal_point: str = option(
-        "auto", "refine the principal point: auto (when >= 10 images share a camera), yes or no", offered=False)
+        "auto", "refine the principal point: auto (when >= 10 images share a camera, kept only when it lowers "
+        "the reprojection error measurably and stays plausible), yes or no", offered=False)
+    pp_significance: float = option(0.001, "p-value of the likelihood-ratio test a refined principal point must "
+                                    "pass to be kept (auto)", offered=False)
+    pp_max_offset: float = option(0.1, "farthest a refined principal point may lie from the image centre, as a "
+                                  "fraction of the width / height (auto)", offered=False)
+    focal_prior_tolerance: float = option(0.2, "relative distance from the EXIF focal prior beyond which refined "
+                                          "intrinsics are implausible (auto)", offered=False)
     matcher: str = option("auto", "pair selection: auto, exhaustive, sequential or retrieval", offered=False)
     exhaustive_max_images: int = option(250, "above this many images, a retrieval shortlist instead of all pairs",
                                         offered=False)
@@ -222,6 +229,7 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
         else int(config.first_octave)
     info["first_octave"] = opts.sift.first_octave
     info["peak_threshold"] = opts.sift.peak_threshold
+    pycolmap.Database.open(str(db)).close()  # import_images needs the file
     done = 0
     for key, ims in groups.items():
         ctx.check_cancel()
@@ -234,7 +242,12 @@ def extract(db: Path, image_root: Path, ingested, config: SfmConfig, ctx: StageC
         masks = [im for im in ims if im.mask_path is not None]
         if masks and config.use_masks:
             reader.mask_path = str(masks[0].mask_path.parent)
-        names = [str(im.path.relative_to(image_root)) for im in ims]
+        names = sorted(str(im.path.relative_to(image_root)) for im in ims)
+        # Image ids in name order: the extractor's writer thread otherwise numbers images in the order their
+        # SIFT finishes, which varies run to run with threads > 1, and the two-view RANSAC (which image is
+        # first in a pair) and the global mapper depend on the ids. Pre-registering costs ~0.1 s on temple.
+        pycolmap.import_images(str(db), str(src_root), camera_mode=pycolmap.CameraMode.SINGLE,
+                               image_names=names, options=reader)
         with _Canceller(ctx) as token:
             pycolmap.extract_features(str(db), str(src_root), image_names=names,
                                       camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
@@ -364,6 +377,56 @@ def map_sparse(db: Path, image_root: Path, out: Path, mapper: str, config: SfmCo
     return recs
 
 
+def _settle_intrinsics(rec, image_root: Path, ingested, config: SfmConfig, ctx: StageContext, threads: int,
+                       refine_pp: bool, report: dict[str, Any]):
+    """Keep a refined principal point only where it measurably helps and is plausible (worker.sfm.intrinsics);
+    report which in report["intrinsics"]."""
+    from worker.sfm.intrinsics import settle_principal_point
+
+    by_rel = {str(im.path.relative_to(image_root)): im for im in ingested.images}
+    priors: dict[int, float | None] = {}
+    for iid in rec.reg_image_ids():
+        im = rec.images[iid]
+        src = by_rel.get(im.name)
+        if src is not None and priors.get(int(im.camera_id)) is None:
+            priors[int(im.camera_id)] = src.focal_prior_px
+    ctx.progress(0.8, "checking the intrinsics")
+    with _Canceller(ctx) as token:
+        rec, report["intrinsics"] = settle_principal_point(rec, config, priors, refine_pp, threads, token)
+    return rec
+
+
+def repeatability(config: SfmConfig, threads: int, mapper: str | None) -> dict[str, Any]:
+    """What a rerun with the same images, options and seed reproduces (measured on temple, 1 and 2 threads)."""
+    seeded = config.seed >= 0
+    return {
+        "seed": config.seed,
+        "deterministic": seeded,
+        "threads": threads,
+        "single_threaded": [],
+        "image_ids": "name order: images are registered in the database before the threaded extraction, "
+                     "which otherwise numbers them as their SIFT finishes (the run-to-run noise: the two-view "
+                     "RANSAC and the global mapper depend on the ids); costs ~0.1 s on temple, where "
+                     "single-threaded extraction would have cost 1.1 s (2.4 vs 1.3 s)",
+        "features": "bit-identical run to run",
+        "matching": ("bit-identical run to run, 1 or 2 threads (two-view RANSAC seeded)" if seeded
+                     else "not repeatable: seed < 0 seeds RANSAC from the clock"),
+        "mapper": {"used": mapper, "seeded": seeded,
+                   "global": "deterministic: bit-identical with 1 thread; with more, Ceres' parallel sums "
+                             "change the last bits (poses ~1e-13, intrinsics ~1e-10 relative; ~1e-8 after the "
+                             "intrinsics check's bundle adjustments), far under 1e-3 deg",
+                   "incremental": "deterministic: bit-identical, 2 threads"},
+        "intrinsics_check": "two bundle adjustments from the mapped model: as repeatable as the mapper",
+        "measured": "temple, 6 runs at seed 0: the same 16 images, poses within 1e-5 deg after alignment, "
+                    "focal and principal point within 1e-5 px, k within 1e-7; 1 thread vs 2: the same",
+        "not_repeatable": ["bitwise, with threads > 1 or across machines: Ceres sums in another order (~1e-8); "
+                           "a decision that sits on its threshold (an outlier filter, the principal point "
+                           "test) could flip",
+                           "across pycolmap versions",
+                           "runs with seed < 0"],
+    }
+
+
 def _rec_summary(rec) -> dict[str, Any]:
     return {"registered": int(rec.num_reg_images()), "points": int(rec.num_points3D()),
             "mean_reproj_error": float(rec.compute_mean_reprojection_error()),
@@ -408,6 +471,9 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
                                               report, stage)
         report["mapping"] = attempts
         _require_reconstruction(best, n, report)
+        best = stage("intrinsics", lambda: _settle_intrinsics(best, image_root, ingested, config, ctx, threads,
+                                                              refine_pp, report))
+        report["repeatability"] = repeatability(config, threads, report.get("mapper"))
         reg_names, warnings = _check_registration(best, best_recs, names, n, config, out_dir, report)
         ctx.progress(0.85, "undistorting")
         scene = stage("undistort", lambda: _undistort_to_scene(best, out_dir / "sparse" / "0", image_root,

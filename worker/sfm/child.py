@@ -32,7 +32,10 @@ def _global_mapping(a: dict[str, Any]) -> None:
     m = opts.mapper
     m.num_threads = a["threads"]
     m.random_seed = a["seed"]
+    # the mapper hands random_seed on to these when >= 0; set them too, in case a version does not
     m.rotation_averaging.random_seed = a["seed"]
+    m.global_positioning.random_seed = a["seed"]
+    m.retriangulation.random_seed = a["seed"]
     m.bundle_adjustment.refine_principal_point = bool(a["refine_pp"])
     m.bundle_adjustment.ceres.use_gpu = False
     opts.mapper = m
