@@ -15,6 +15,11 @@ depends_on = None
 
 
 def upgrade() -> None:
+    _create_owners_workers_scenes_tokens_images()
+    _create_jobs_uploads_artifacts_events()
+
+
+def _create_owners_workers_scenes_tokens_images() -> None:
     op.create_table('owners',
     sa.Column('id', sa.String(length=32), nullable=False),
     sa.Column('name', sa.String(length=200), nullable=False),
@@ -79,6 +84,8 @@ def upgrade() -> None:
     with op.batch_alter_table('images', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_images_scene_id'), ['scene_id'], unique=False)
 
+
+def _create_jobs_uploads_artifacts_events() -> None:
     op.create_table('jobs',
     sa.Column('id', sa.String(length=32), nullable=False),
     sa.Column('scene_id', sa.String(length=32), nullable=False),
@@ -154,7 +161,6 @@ def upgrade() -> None:
     )
     with op.batch_alter_table('job_events', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_job_events_job_id'), ['job_id'], unique=False)
-
 
 
 def downgrade() -> None:
