@@ -28,6 +28,7 @@ from pathlib import Path
 from sqlalchemy import select
 
 from server.auth import Principal
+from worker.storage import secret_file
 from worker.store import Database, Owner, Token
 
 TICKET_PREFIX = "pft_"  # never a token: those start with "pf_" and tickets are refused as bearer tokens
@@ -43,18 +44,7 @@ def load_key(data_dir: Path) -> bytes:
     if env:
         return hashlib.sha256(env.encode()).digest()
     path = data_dir / _KEY_FILE
-    if not path.exists():
-        tmp = data_dir / f".{_KEY_FILE}.{os.getpid()}.{secrets.token_hex(4)}"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "wb") as f:
-            f.write(secrets.token_bytes(32))
-        try:
-            os.link(tmp, path)  # atomic: of two processes creating it at once, one key wins
-        except FileExistsError:
-            pass
-        finally:
-            tmp.unlink()
-    key = path.read_bytes()
+    key = secret_file(path, lambda: secrets.token_bytes(32))
     if len(key) < 32:
         raise RuntimeError(f"{path} holds {len(key)} bytes; delete it to have a new key made")
     return key

@@ -5,7 +5,9 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import secrets
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -67,3 +69,21 @@ class Storage:
     def remove_tree(self, path: Path) -> None:
         if path.resolve().is_relative_to(self.root.resolve()):
             shutil.rmtree(path, ignore_errors=True)
+
+
+def secret_file(path: Path, make: Callable[[], bytes]) -> bytes:
+    """The bytes of a secret kept in `path` (mode 0600), made by `make` the first time. Of two processes
+    creating it at once, one secret wins: each writes its own temporary file and hard-links it into place."""
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(make())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink()
+    return path.read_bytes()

@@ -28,7 +28,6 @@ import http.client
 import ipaddress
 import json
 import logging
-import os
 import secrets
 import socket
 import ssl
@@ -47,6 +46,7 @@ from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from worker.settings import Settings
+from worker.storage import secret_file
 from worker.store import Database, JobEvent, WebhookDelivery, utcnow
 
 log = logging.getLogger("photofield.webhooks")
@@ -166,21 +166,8 @@ def signing_secret(settings: Settings) -> str:
     0600, by whichever process needs it first)."""
     if settings.webhook_secret is not None and settings.webhook_secret.get_secret_value():
         return settings.webhook_secret.get_secret_value()
-    data_dir = Path(settings.data_dir)
-    path = data_dir / _KEY_FILE
-    if not path.exists():
-        data_dir.mkdir(parents=True, exist_ok=True)
-        tmp = data_dir / f".{_KEY_FILE}.{os.getpid()}.{secrets.token_hex(4)}"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write("whsec_" + secrets.token_hex(32))
-        try:
-            os.link(tmp, path)  # atomic: of two processes creating it at once, one secret wins
-        except FileExistsError:
-            pass
-        finally:
-            tmp.unlink()
-    secret = path.read_text().strip()
+    path = Path(settings.data_dir) / _KEY_FILE
+    secret = secret_file(path, lambda: ("whsec_" + secrets.token_hex(32)).encode()).decode().strip()
     if len(secret) < 16:
         raise RuntimeError(f"{path} holds a secret of {len(secret)} characters; delete it to have one made")
     return secret
