@@ -121,7 +121,7 @@ def triangulate_known(scene: Scene, work_dir: Path, config: TriangulateConfig, c
 
 
 def _triangulate(cams: list[Camera], work_dir: Path, config: TriangulateConfig, ctx: StageContext):
-    from worker.sfm import _quiet_logs, _threads, remove_database
+    from worker.sfm.features import _quiet_logs, _threads, remove_database
 
     _quiet_logs()
     threads = _threads(config, ctx)  # reads config.threads, as SfmConfig's
@@ -159,7 +159,7 @@ def _extract_pinhole(db: Path, root: Path, cams: list[Camera], paths: list[Path]
     import pycolmap
     from PIL import Image as PILImage
 
-    from worker.sfm import _Canceller
+    from worker.sfm.features import _Canceller
 
     groups: dict[tuple, list[int]] = {}
     for i, (c, p) in enumerate(zip(cams, paths, strict=True)):
@@ -192,7 +192,7 @@ def _match_pairs(db: Path, work_dir: Path, names: list[str], pairs: list, ctx: S
     matching's seconds."""
     import pycolmap
 
-    from worker.sfm import _Canceller
+    from worker.sfm.features import _Canceller
 
     pairs_file = work_dir / "pairs.txt"
     pairs_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
@@ -241,7 +241,7 @@ def _triangulate_model(rec, db: Path, root: Path, work_dir: Path, ctx: StageCont
     """Triangulate points into the posed model (poses and intrinsics fixed), keeping two-view tracks."""
     import pycolmap
 
-    from worker.sfm import _Canceller
+    from worker.sfm.features import _Canceller
 
     tri_opts = pycolmap.IncrementalPipelineOptions()
     tri_opts.num_threads = threads

@@ -1,0 +1,90 @@
+"""SfM configuration: the options of each stage, the presets, and the held-out split."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from worker.options import option
+from worker.scene import Scene
+
+
+@dataclass
+class SfmConfig:
+    feature_max_size: int = option(1600, "long side (px) features are extracted at (0: the working copy's size)",
+                                   offered=False)
+    # matching cost grows with its square; 4096 suffices on every shared set
+    max_features: int = option(4096, "most SIFT features extracted per image", offered=False)
+    # "auto": -1 (upsampled: the many small features GLOMAP's tracks need; with 0, lund's ~2000 keypoints per
+    # image gave no reconstruction) up to 1600 px long side, else 0
+    first_octave: str = option("auto", "SIFT first octave: auto, -1 (upsampled) or 0", offered=False)
+    peak_threshold: float = option(0.0066667, "SIFT contrast threshold (COLMAP's default 0.02/3)", offered=False)
+    # "yes": extract on contrast-equalised (CLAHE) copies with a 4x lower SIFT threshold; "auto": when
+    # pre-flight finds the set textureless (median FAST corners < 300). Not the default: on dino it gives more
+    # keypoints but no better registration, at 20x the matching time.
+    low_texture: str = option("no", "extract on contrast-equalised copies: no, yes or auto (textureless sets)",
+                              offered=False)
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model (one camera per device + resolution + focal)",
+                               offered=False)
+    refine_principal_point: str = option(
+        "auto", "refine the principal point: auto (when >= 10 images share a camera, kept only when it lowers "
+        "the reprojection error measurably and stays plausible), yes or no", offered=False)
+    pp_significance: float = option(0.001, "p-value of the likelihood-ratio test a refined principal point must "
+                                    "pass to be kept (auto)", offered=False)
+    pp_max_offset: float = option(0.1, "farthest a refined principal point may lie from the image centre, as a "
+                                  "fraction of the width / height (auto)", offered=False)
+    focal_prior_tolerance: float = option(0.2, "relative distance from the EXIF focal prior beyond which refined "
+                                          "intrinsics are implausible (auto)", offered=False)
+    matcher: str = option("auto", "pair selection: auto, exhaustive, sequential or retrieval", offered=False)
+    exhaustive_max_images: int = option(250, "above this many images, a retrieval shortlist instead of all pairs",
+                                        offered=False)
+    sequential_overlap: int = option(12, "neighbours each image is matched with (sequential matcher)",
+                                     offered=False)
+    retrieval_neighbors: int = option(30, "shortlist size per image (retrieval matcher)", offered=False)
+    guided_matching: bool = option(False, "re-match each pair guided by its two-view geometry", offered=False)
+    mapper: str = option("global", "mapper: global (GLOMAP) or incremental", offered=False)
+    fallback: bool = option(True, "try the other mapper when registration is under fallback_ratio",
+                            offered=False)
+    fallback_ratio: float = option(0.95, "registered fraction under which the other mapper is tried",
+                                   offered=False)
+    warn_ratio: float = option(0.8, "registered fraction under which SFM_LOW_REGISTRATION warns", offered=False)
+    fail_ratio: float = option(0.4, "registered fraction under which SFM_LOW_REGISTRATION fails", offered=False)
+    min_model_size: int = option(3, "fewest registered images a model may have", offered=False)
+    seed: int = option(0, "random seed", offered=False)
+    threads: int = option(0, "threads (0: the context's threads, or the free cores)", offered=False)
+    undistort: bool = option(True, "undistort the images to PINHOLE cameras for training", offered=False)
+    # default off: background texture helps SfM; masks still travel to the Scene, undistorted, for training
+    use_masks: bool = option(False, "restrict features to the masks", offered=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+PRESETS: dict[str, SfmConfig] = {
+    "preview": SfmConfig(feature_max_size=1024, max_features=2048, fallback=False),
+    "balanced": SfmConfig(),
+    "quality": SfmConfig(feature_max_size=2400, max_features=8192, first_octave="-1", guided_matching=True),
+}
+PRESETS["auto"] = PRESETS["balanced"]
+PRESETS["default"] = PRESETS["balanced"]
+
+
+def assign_split(scene: Scene, eval_split: str) -> None:
+    """Mark held-out views: "every-8th" (of the name-sorted cameras, index % 8 == 0), "none" (all train),
+    "test" (keep the known split; a scene without one gets every-8th)."""
+    if eval_split == "none":
+        for c in scene.cameras:
+            c.split = "train"
+    elif eval_split == "every-8th":
+        for i, c in enumerate(sorted(scene.cameras, key=lambda c: c.name)):
+            c.split = "test" if i % 8 == 0 else "train"
+    elif eval_split == "test":
+        if not scene.test:
+            assign_split(scene, "every-8th")
+    else:
+        raise ValueError(f"unknown eval split {eval_split!r}")
+
+
+def config_from(preset: str | None = None, **overrides: Any) -> SfmConfig:
+    base = PRESETS.get(preset or "balanced", PRESETS["balanced"])
+    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
