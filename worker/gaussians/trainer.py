@@ -136,8 +136,7 @@ class Trainer(TrainingLoop):
         cfg = self.cfg
         self.params = init_params(self.scene, cfg, np.random.default_rng(cfg.seed), self.init_points)
         self.params = {k: v.detach().to(self.dev).requires_grad_(True) for k, v in self.params.items()}
-        ev = cfg.eval
-        self.divergence = rules.Divergence(ev.backoff_db, ev.backoff_max, cfg.budget.checkpoint_seconds)
+        self.divergence = self.new_divergence()
         self.opt = Adam(self.params, self.lrs(0.0), native=self.backend == "cpu")
         self.step, self.elapsed, self.cpu_seconds, self.curve = 0, 0.0, 0.0, []
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -147,6 +146,10 @@ class Trainer(TrainingLoop):
         self.resumed_from: int | None = None
         self.poses = self.pose_refiner()
         self.view_loss: dict[int, tuple[float, float]] = {}
+
+    def new_divergence(self) -> rules.Divergence:
+        ev, b = self.cfg.eval, self.cfg.budget
+        return rules.Divergence(ev.backoff_db, ev.backoff_max, b.checkpoint_seconds)
 
     def pose_refiner(self) -> PoseRefiner | None:
         lr = self.cfg.optim.pose_lr
@@ -355,7 +358,7 @@ class Trainer(TrainingLoop):
         model = self.out_dir / "model"
         saved = furthest_state([model / CKPT, model / GOOD]) if self.ctx.resume else None
         if saved is not None and saved.get("version") == 2:
-            self.fresh()  # the objects a state is loaded into
+            self.divergence = self.new_divergence()  # the one object restore loads into
             restore(self, saved)
         else:
             self.fresh()
@@ -394,6 +397,3 @@ def train(scene: Scene, out_dir: Path, preset: str | None = "balanced", options:
         if "out of memory" in msg.lower() or "can't allocate memory" in msg.lower():
             raise PipelineError("OUT_OF_MEMORY", f"out of memory while training: {msg[:200]}", details=ceiling) from e
         raise
-
-
-__all__ = ["Trainer", "train"]
