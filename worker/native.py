@@ -57,12 +57,15 @@ def march_flags() -> tuple[str, ...]:
 
 
 def build_digest(sources: list[Path], cflags: list[str]) -> str:
-    """A build's key: its sources, flags, torch version and this CPU's flags (a build made for another
-    machine or torch is never loaded)."""
+    """A build's key: its sources (paths and contents), flags, torch version and this CPU's flags (a build
+    made for another machine, torch or checkout is never loaded)."""
     import torch
 
     h = hashlib.sha256()
     for s in sources:
+        # the path too: torch's ninja file names the sources, so two checkouts sharing one folder would
+        # rebuild it for each other in turn
+        h.update(str(Path(s).resolve()).encode())
         h.update(Path(s).read_bytes())
     h.update(" ".join(cflags).encode())
     h.update(torch.__version__.encode())
