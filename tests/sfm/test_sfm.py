@@ -60,6 +60,8 @@ def test_temple_output_contract(temple_run):
     assert 0 < rep["mean_reproj_error"] < 1.0 and rep["components"] == [16]
     assert rep["seed"] == 0 and rep["options"]["max_features"] == PRESETS["balanced"].max_features
     assert {"features", "matching", "mapping_global", "intrinsics", "undistort"} <= set(rep["timings"])
+    # a camera walked round the object: its matches move between views
+    assert rep["static_background"]["pairs"] > 20 and rep["static_background"]["static_pairs"] == 0
     # temple asks for its principal point (T = 45 > 13.8; 3 % of the width from the centre, the truth is
     # 2.8 % off): refined; fixed at the centre the median rotation error is 0.83 deg
     intr = rep["intrinsics"]
@@ -182,6 +184,32 @@ def test_narrow_crop_keeps_the_principal_point_at_the_centre(tmp_path, datasets)
     assert (cx, cy) == (280.0, 210.0)
     res = compare_to_gt(scene_poses(scene)[0], load_dtu_cameras(dtu / "cameras.npz"))
     assert res["registered"] == 16 and res["rot_err_median_deg"] < 1.0, res["rot_err_median_deg"]
+
+
+def _cams_at(centres):
+    from worker.scene import Camera, Scene
+
+    cams = []
+    for i, c in enumerate(centres):
+        m = np.eye(4)
+        m[:3, 3] = c
+        cams.append(Camera(f"{i:04d}.jpg", "", 64, 48, 50.0, 50.0, 32.0, 24.0, m.tolist(), "train"))
+    return Scene(cameras=cams)
+
+
+def test_every_8th_never_holds_out_the_ends_of_a_walk():
+    n = 25  # a walk: 0 and 24 are both multiples of 8 and ends of the path
+    walk = _cams_at([(0.1 * i, 0.0, 0.0) for i in range(n)])
+    assign_split(walk, "every-8th")
+    assert [c.name for c in walk.test] == ["0008.jpg", "0016.jpg"]
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)  # a ring closes: its first view is not an end
+    ring = _cams_at([(np.cos(a), np.sin(a), 0.0) for a in t])
+    assign_split(ring, "every-8th")
+    assert [c.name for c in ring.test] == ["0000.jpg", "0008.jpg", "0016.jpg", "0024.jpg"]
+    rng = np.random.default_rng(0)  # unordered photos trace no path
+    scattered = _cams_at(rng.normal(size=(n, 3)))
+    assign_split(scattered, "every-8th")
+    assert len(scattered.test) == 4
 
 
 def test_assign_split(temple_run):

@@ -30,6 +30,7 @@ from worker.sfm.mapping import (
     _settle_intrinsics,
     repeatability,
 )
+from worker.sfm.static_background import check_static_background
 
 # --------------------------------------------------------------------------------------------- helpers
 
@@ -69,6 +70,8 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
         ctx.check_cancel()
         report["matching"] = stage("matching", lambda: match(db, ingested, config, ctx, threads))
         report["matcher"] = report["matching"]["matcher"]
+        report["static_background"] = check_static_background(
+            str(db), any(im.mask_path is not None for im in ingested.images), config.use_masks)
         ctx.check_cancel()
         refine_pp = _refine_pp(config, ingested)
         best, best_recs, attempts = _map_best(db, image_root, out_dir, config, ctx, threads, refine_pp, n,

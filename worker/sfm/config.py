@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+import numpy as np
+
 from worker.options import option
 from worker.scene import Scene
 
@@ -54,7 +56,8 @@ class SfmConfig:
     threads: int = option(0, "threads (0: the context's threads, or the free cores)", offered=False)
     undistort: bool = option(True, "undistort the images to PINHOLE cameras for training", offered=False)
     # default off: background texture helps SfM; masks still travel to the Scene, undistorted, for training
-    use_masks: bool = option(False, "restrict features to the masks", offered=False)
+    use_masks: bool = option(False, "Restrict SfM's features to the uploaded masks (for an object turned in front "
+                                    "of a still background).")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -70,19 +73,35 @@ PRESETS["default"] = PRESETS["balanced"]
 
 
 def assign_split(scene: Scene, eval_split: str) -> None:
-    """Mark held-out views: "every-8th" (of the name-sorted cameras, index % 8 == 0), "none" (all train),
-    "test" (keep the known split; a scene without one gets every-8th)."""
+    """Mark held-out views: "every-8th" (of the name-sorted cameras, index % 8 == 0, except the two ends of
+    a walk: see `is_walk`), "none" (all train), "test" (keep the known split; a scene without one gets
+    every-8th)."""
     if eval_split == "none":
         for c in scene.cameras:
             c.split = "train"
     elif eval_split == "every-8th":
-        for i, c in enumerate(sorted(scene.cameras, key=lambda c: c.name)):
-            c.split = "test" if i % 8 == 0 else "train"
+        cams = sorted(scene.cameras, key=lambda c: c.name)
+        ends = {0, len(cams) - 1} if is_walk([c.c2w_np[:3, 3] for c in cams]) else set()
+        for i, c in enumerate(cams):
+            c.split = "test" if i % 8 == 0 and i not in ends else "train"
     elif eval_split == "test":
         if not scene.test:
             assign_split(scene, "every-8th")
     else:
         raise ValueError(f"unknown eval split {eval_split!r}")
+
+
+def is_walk(centres: list[np.ndarray]) -> bool:
+    """Whether cameras in capture (name) order trace an open path: neighbours close together compared with
+    the capture's spread, and the two ends far apart. A held-out view at an end of a walk is an
+    extrapolation, which says nothing about the model, so those two always train."""
+    if len(centres) < 8:
+        return False
+    c = np.asarray(centres, dtype=np.float64)
+    step = float(np.median(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+    spread = float(np.linalg.norm(c - c.mean(0), axis=1).mean())
+    ordered = step < 0.3 * spread
+    return bool(ordered and np.linalg.norm(c[0] - c[-1]) > 0.5 * spread)
 
 
 def config_from(preset: str | None = None, **overrides: Any) -> SfmConfig:
