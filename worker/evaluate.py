@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from worker.scene import Camera, Scene, load_image
+from worker.scene import Camera, Scene, load_image, load_mask
 
 
 def psnr(pred: torch.Tensor, gt: torch.Tensor) -> float:
@@ -54,11 +54,41 @@ def ssim_map(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 RenderFn = Callable[[Camera], np.ndarray]  # camera -> H×W×3 float32 in [0,1]
 
 
+def fit_affine(pred: torch.Tensor, gt: torch.Tensor, ridge: float = 1e-3) -> torch.Tensor:
+    """The 4×3 colour transform W (gt ≈ [pred, 1]·W) by least squares, ridge-pulled towards identity."""
+    x = torch.cat([pred.reshape(-1, 3), torch.ones(pred[..., :1].numel(), 1)], 1).double()
+    y = gt.reshape(-1, 3).double()
+    w0 = torch.cat([torch.eye(3), torch.zeros(1, 3)]).double()
+    lam = ridge * len(x)
+    return torch.linalg.solve(x.T @ x + lam * torch.eye(4, dtype=x.dtype), x.T @ y + lam * w0).float()
+
+
+def fit_split(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
+    """The held-out protocol for a model with per-image appearance (NeRF-W's): fit the view's colour
+    transform on the left half of the image, score the right half with and without it. Both numbers are on
+    the same pixels, so their difference is what the view's exposure and white balance cost."""
+    half = pred.shape[1] // 2
+    w = fit_affine(pred[:, :half], gt[:, :half])
+    right, gt_right = pred[:, half:], gt[:, half:]
+    fitted = torch.cat([right.reshape(-1, 3), torch.ones(right[..., :1].numel(), 1)], 1) @ w
+    return {"psnr_right": psnr(right, gt_right), "psnr_right_fit": psnr(fitted.reshape(right.shape), gt_right)}
+
+
+def masked_psnr(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float | None:
+    """PSNR over the mask's pixels (mask H×W×1 in [0,1], weights); None for an empty mask."""
+    w = mask.expand_as(gt)
+    if float(w.sum()) <= 0:
+        return None
+    mse = float((((pred.clamp(0, 1) - gt) ** 2) * w).sum() / w.sum())
+    return float("inf") if mse == 0 else -10.0 * float(np.log10(mse))
+
+
 def evaluate_views(render: RenderFn, scene: Scene, out_dir: Path, cameras: list[Camera] | None = None,
-                   save: bool = True) -> dict[str, Any]:
+                   save: bool = True, appearance: bool = False) -> dict[str, Any]:
     """Render every held-out camera, compare with its image, save eval/renders/NAME.png.
 
-    Returns {"psnr", "ssim", "views": [{"name", "psnr", "ssim"}], "render_seconds"}.
+    Returns {"psnr", "ssim", "views": [{"name", "psnr", "ssim"}], "render_seconds"}; with `appearance`, also
+    each view's `fit_split` scores and their means; where views have mask files, `psnr_masked` too.
     """
     import cv2
 
@@ -73,14 +103,23 @@ def evaluate_views(render: RenderFn, scene: Scene, out_dir: Path, cameras: list[
         gt = load_image(cam, scene.background, (cam.width, cam.height))
         a, b = torch.from_numpy(img), torch.from_numpy(gt)
         views.append({"name": cam.name, "psnr": psnr(a, b), "ssim": ssim(a, b)})
+        if appearance:
+            views[-1].update(fit_split(a, b))
+        if cam.mask_path:
+            views[-1]["psnr_masked"] = masked_psnr(a, b, torch.from_numpy(load_mask(cam, (cam.width, cam.height))))
         if save:
             bgr = (img[..., ::-1] * 255 + 0.5).astype(np.uint8)
             cv2.imwrite(str(renders_dir / (Path(cam.name).stem + ".png")), bgr)
     n = max(1, len(views))
-    return {
+    out = {
         "psnr": sum(v["psnr"] for v in views) / n if views else None,
         "ssim": sum(v["ssim"] for v in views) / n if views else None,
         "n_views": len(views),
         "views": views,
         "render_seconds": time.perf_counter() - t0,
     }
+    for key in ("psnr_right", "psnr_right_fit", "psnr_masked"):
+        vals = [v[key] for v in views if v.get(key) is not None]
+        if vals:
+            out[key] = float(np.mean(vals))
+    return out

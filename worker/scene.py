@@ -132,6 +132,30 @@ def load_image(cam: Camera, background: str | None = None, size: tuple[int, int]
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+def load_mask(cam: Camera, size: tuple[int, int] | None = None) -> np.ndarray | None:
+    """The camera's mask as float32 H×W×1 in [0,1] (1 = the object): its mask file (white = keep), else the
+    image's own alpha channel; None where it has neither. `size` (w, h) resizes as load_image does."""
+    import cv2
+
+    src = cam.mask_path or cam.image_path
+    m = cv2.imread(src, cv2.IMREAD_UNCHANGED)
+    if m is None:
+        if cam.mask_path:
+            raise FileNotFoundError(cam.mask_path)
+        return None
+    if cam.mask_path is None:
+        if m.ndim != 3 or m.shape[2] != 4:
+            return None
+        m = m[..., 3]
+    elif m.ndim == 3:
+        m = m[..., :3].max(axis=2)
+    m = m.astype(np.float32) / (65535.0 if m.dtype == np.uint16 else 255.0)
+    w, h = size or (cam.width, cam.height)
+    if (m.shape[1], m.shape[0]) != (w, h):
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA if w < m.shape[1] else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(m[..., None], dtype=np.float32)
+
+
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # Blender/OpenGL camera axes -> OpenCV
 
 

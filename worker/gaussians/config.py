@@ -53,8 +53,9 @@ class ModelConfig:
     sh_degree: int = option(3, "Spherical-harmonics degree of the view-dependent colour (0 = flat colour).",
                             min=0, max=3)
     sh_up_fracs: tuple[float, ...] = (0.15, 0.3, 0.45)  # schedule fraction at which each SH band switches on
-    background: Literal["auto", "white", "black"] = option(
-        "auto", "Background behind the gaussians (auto: the dataset's, e.g. white for NeRF-synthetic).")
+    background: Literal["auto", "white", "black", "random"] = option(
+        "auto", "Background behind the gaussians (auto: the dataset's, e.g. white for NeRF-synthetic; random: a "
+                "new colour each step behind images with alpha, so what lies outside the object must be empty).")
     # after training (or at sh_prune_at), drop the top SH bands while the held-out subset loses < sh_prune_db
     sh_prune_db: float = 0.0
     sh_prune_at: float = 1.0
@@ -62,6 +63,30 @@ class ModelConfig:
     # smallest share whose held-out loss is under sh_prune_db (splat.ply then carries them in `sh_rest`)
     sh_sparse_shares: tuple[float, ...] = ()
     contribution_views: int = 24  # training views a gaussian's blending weight is summed over
+
+
+@dataclass(frozen=True)
+class ImagesConfig:
+    """What the photos are taken to show: masks, per-image appearance, a far background, and the gaussians
+    that no view can vouch for."""
+
+    masks: Literal["auto", "loss", "off"] = option(
+        "auto", "Masks (a masks/ folder uploaded with the images): pixels outside a view's mask do not count in "
+                "the loss (auto and loss: where views have masks).")
+    prune_masked: bool = option(False, "Drop gaussians that project only into masked-out pixels (needs masks).")
+    appearance: Literal["auto", "affine", "off"] = option(
+        "auto", "Learn a colour transform per training photo (exposure, white balance), pulled towards "
+                "identity and used in training only (auto: for photos, not synthetic renders).")
+    appearance_lr: float = 2e-3
+    appearance_reg: float = 1e-2  # × the squared distance of a view's transform from identity, in the loss
+    background_model: Literal["auto", "sphere", "off"] = option(
+        "auto", "A far background of its own: gaussians on a sphere beyond the cameras, coloured from the photos "
+                "(auto: for photos without masks), so the sky and far walls are not floaters near the cameras.")
+    background_points: int = 8_000  # gaussians on the background sphere (at most a fifth of the budget)
+    background_radius: float = 4.0  # × the farthest camera's distance from the scene's centre
+    prune_near: Literal["auto", "on", "off"] = option(
+        "auto", "Drop gaussians closer to most views that see them than those views' near planes (half the "
+                "nearest points' depth): floaters in front of the cameras (auto: for photos).")
 
 
 @dataclass(frozen=True)
@@ -162,6 +187,7 @@ class GaussiansConfig:
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     init: InitConfig = field(default_factory=InitConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    images: ImagesConfig = field(default_factory=ImagesConfig)
     res: ResolutionConfig = field(default_factory=ResolutionConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     growth: GrowthConfig = field(default_factory=GrowthConfig)

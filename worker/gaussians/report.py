@@ -29,7 +29,8 @@ def finish(tr: Trainer) -> dict[str, Any]:
     t0 = time.perf_counter()
     test = [c.scaled(tr.base) if tr.base != 1 else c for c in scene.test]
     final_deg = tr.sh_degree(tr.fraction())
-    ev = evaluate_views(lambda c: tr.render_np(c, final_deg), scene, out, cameras=test) if test else {
+    ev = evaluate_views(lambda c: tr.render_np(c, final_deg), scene, out, cameras=test,
+                        appearance=tr.appearance is not None) if test else {
         "psnr": None, "ssim": None, "views": [], "n_views": 0}
     eval_s = time.perf_counter() - t0
     try:
@@ -107,8 +108,21 @@ def _metrics(tr: Trainer, ev: dict[str, Any], eval_s: float, sizes: dict[str, in
         "sh_degree": final_deg, "threads": tr.threads,
         "profile_ms_per_step": {k: round(v, 3) for k, v in sorted(per_step.items())},
         "profile_seconds": {k: round(v, 3) for k, v in sorted(prof.items())},
+        "images": images_report(tr, ev),
         "config": cfg.to_dict(),
     }
+
+
+def images_report(tr: Trainer, ev: dict[str, Any]) -> dict[str, Any]:
+    """What the images group did: its resolved modes, the appearance transforms learnt and the held-out
+    protocol's two numbers (right halves without and with a fit on the left), masked PSNR, culled counts."""
+    out: dict[str, Any] = {**tr.modes, "culled": dict(tr.culled)}
+    if tr.appearance is not None:
+        out["appearance_transforms"] = tr.appearance.summary()
+    for key in ("psnr_right", "psnr_right_fit", "psnr_masked"):
+        if ev.get(key) is not None:
+            out[key] = ev[key]
+    return out
 
 
 def _warn(tr: Trainer, fit: dict[str, Any], psnr: float | None) -> None:

@@ -85,3 +85,17 @@ def pose_evidence(init: dict[str, Any]) -> float | None:
     found (poses off by 2° triangulate fewer; none at all is no evidence)."""
     tri = init if "mean_reproj_error" in init else (init.get("triangulation") or {})
     return tri.get("mean_reproj_error") if (tri.get("points") or 0) >= 50 else None
+
+
+def image_modes(cfg: GaussiansConfig, scene: Scene) -> dict[str, Any]:
+    """What the `images` group's auto settings resolve to for this scene (reported as metrics["images"]).
+    Photos are scenes without a known background (not synthetic renders on white or black)."""
+    im = cfg.images
+    photos = scene.background is None
+    has_masks = any(c.mask_path for c in scene.train)
+    masks = "loss" if im.masks != "off" and has_masks else "off"
+    return {"photos": photos, "masks": masks, "prune_masked": bool(im.prune_masked and masks == "loss"),
+            "appearance": im.appearance == "affine" or (im.appearance == "auto" and photos),
+            "background_sphere": im.background_model == "sphere" or (
+                im.background_model == "auto" and photos and masks == "off"),
+            "prune_near": im.prune_near == "on" or (im.prune_near == "auto" and photos)}

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from worker.errors import PipelineError
+from worker.gaussians.appearance import Appearance
 from worker.gaussians.model import Adam
 from worker.gaussians.strategy import BudgetedGrowth
 
@@ -29,7 +30,8 @@ def snapshot(tr: Trainer) -> dict[str, Any]:
             "divergence": tr.divergence.state_dict(), "sh_cap": tr.sh_cap, "sh_rows": tr.sh_rows,
             "sh_pruning": tr.sh_pruning, "rejoined": tr.rejoined, "view_loss": tr.view_loss,
             "poses": tr.poses.state_dict() if tr.poses else None, "config": tr.cfg.to_dict(),
-            "sh_degree": tr.sh_degree(tr.fraction()), "bg": tr.bg_name, "version": VERSION}
+            "sh_degree": tr.sh_degree(tr.fraction()), "bg": tr.bg_name, "culled": dict(tr.culled),
+            "appearance": tr.appearance.state_dict() if tr.appearance is not None else None, "version": VERSION}
 
 
 def restore(tr: Trainer, st: dict[str, Any]) -> None:
@@ -43,7 +45,7 @@ def restore(tr: Trainer, st: dict[str, Any]) -> None:
     tr.gen.set_state(st["gen"])
     tr.pyrng = random.Random()
     tr.pyrng.setstate(st["pyrng"])
-    tr.strategy = BudgetedGrowth(tr.cfg.growth, tr.n)
+    tr.strategy = BudgetedGrowth(tr.cfg.growth, tr.n, tr.far)
     tr.strategy.load_state_dict(st["strategy"])
     tr.growth.record = dict(st["growth"])
     tr.res_gate.switch, tr.time_check.extension = st["res_switch"], st["extension"]
@@ -51,6 +53,14 @@ def restore(tr: Trainer, st: dict[str, Any]) -> None:
     tr.sh_cap, tr.sh_rows, tr.sh_pruning = st["sh_cap"], st["sh_rows"], st["sh_pruning"]
     tr.rejoined = st["rejoined"]  # the views themselves are appended once the images are loaded
     tr.view_loss = dict(st["view_loss"])
+    tr.culled = dict(st.get("culled") or {"masked": 0, "near": 0})
+    tr.appearance = None
+    if tr.modes["appearance"]:
+        im = tr.cfg.images
+        tr.appearance = Appearance(len(tr.scene.train) + len(tr.val_views), im.appearance_lr, im.appearance_reg,
+                                   tr.dev)
+        if st.get("appearance"):
+            tr.appearance.load_state_dict(st["appearance"])
     tr.resumed_from = tr.step
     tr.poses = tr.pose_refiner()
     if tr.poses is not None and st.get("poses"):

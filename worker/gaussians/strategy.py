@@ -18,8 +18,9 @@ from worker.scene import Camera
 
 
 class BudgetedGrowth:
-    def __init__(self, cfg: GrowthConfig, n: int):
+    def __init__(self, cfg: GrowthConfig, n: int, far: float = float("inf")):
         self.cfg = cfg
+        self.far = far  # gaussians this far from the centre (the background sphere) may be large
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -73,7 +74,7 @@ class BudgetedGrowth:
         scales = torch.exp(params["scales"]).max(dim=1).values
         prune = opac < c.prune_opacity
         if step > 2 * c.densify_every * 5:
-            prune |= scales > 0.1 * extent
+            prune |= (scales > 0.1 * extent) & (params["means"].norm(dim=1) < self.far)
         room = max(0, self.target(budget, f) - (n - int(prune.sum())))
         cand = (avg >= c.grad_threshold * 0.1) & ~prune & (self.grad_cnt > 0)
         idx = torch.nonzero(cand).squeeze(1)

@@ -16,10 +16,12 @@ import torch
 
 from worker.context import StageContext, free_cores
 from worker.errors import Canceled, PipelineError
-from worker.gaussians import rules, sizing
+from worker.gaussians import background, culling, rules, sizing
+from worker.gaussians.appearance import Appearance
 from worker.gaussians.backends import BLUR, CamT, l1_ssim_loss, pick_backend, render
 from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.model import Adam, init_params
+from worker.gaussians.ops import keep_rows
 from worker.gaussians.poses import PoseRefiner
 from worker.gaussians.state import GOOD, back_off, restore, snapshot
 from worker.gaussians.strategy import BudgetedGrowth
@@ -61,7 +63,15 @@ class Trainer(TrainingLoop):
             self.sizing["seconds"] = round(self.max_seconds, 3)
         self.checkpoint_seconds = cfg.budget.checkpoint_seconds
         self.init_points, self.init = sizing.initial_points(scene, cfg, self.out_dir, ctx)
-        self.views = Views(scene.train, scene.background, self.base)
+        self.modes = sizing.image_modes(cfg, scene)
+        # a random background needs the images' alpha: they load composited on black, the colour is added per step
+        self.views = Views(scene.train, "black" if self.bg_name == "random" else scene.background, self.base,
+                           with_masks=self.modes["masks"] == "loss" or self.bg_name == "random")
+        self.eval_bg = self.bg_name if self.bg_name != "random" else (scene.background or "black")
+        self.culled = {"masked": 0, "near": 0}
+        # beyond the cameras, where the background sphere lies: exempt from the pruning of large gaussians
+        self.far = 0.5 * background.sphere_radius(scene, cfg.images.background_radius) \
+            if self.modes["background_sphere"] else float("inf")
         self.held = HeldOut(scene.val or scene.test, min(ev.eval_views, len(scene.val or scene.test)), self.base,
                             scene.background)
         g, r = cfg.growth, cfg.res
@@ -79,6 +89,7 @@ class Trainer(TrainingLoop):
         self.refine_poses = o.pose_refine == "on" or (o.pose_refine == "auto" and self.pose_reproj_px is not None
                                                       and self.pose_reproj_px > o.pose_refine_px)
         self.steps_here = 0
+        self.nears: list[float] | None = None  # each training view's near plane (prune_near), made when first used
 
     # -- schedules
     def fraction(self) -> float:
@@ -134,18 +145,39 @@ class Trainer(TrainingLoop):
     # -- state
     def fresh(self) -> None:
         cfg = self.cfg
-        self.params = init_params(self.scene, cfg, np.random.default_rng(cfg.seed), self.init_points)
+        rng = np.random.default_rng(cfg.seed)
+        self.params = init_params(self.scene, cfg, rng, self.init_points)
+        if self.modes["background_sphere"]:
+            self.params = self.with_background(self.params, rng)
         self.params = {k: v.detach().to(self.dev).requires_grad_(True) for k, v in self.params.items()}
+        self.appearance = Appearance(len(self.scene.train) + len(self.val_views), cfg.images.appearance_lr,
+                                     cfg.images.appearance_reg, self.dev) if self.modes["appearance"] else None
         self.divergence = self.new_divergence()
         self.opt = Adam(self.params, self.lrs(0.0), native=self.backend == "cpu")
         self.step, self.elapsed, self.cpu_seconds, self.curve = 0, 0.0, 0.0, []
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.pyrng = random.Random(cfg.seed)
         self.perm: list[int] = []
-        self.strategy = BudgetedGrowth(cfg.growth, self.n)
+        self.strategy = BudgetedGrowth(cfg.growth, self.n, self.far)
         self.resumed_from: int | None = None
         self.poses = self.pose_refiner()
         self.view_loss: dict[int, tuple[float, float]] = {}
+
+    def with_background(self, params: dict[str, torch.Tensor], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """The initial gaussians plus the background sphere's (budgets count them too: at most a fifth)."""
+        im = self.cfg.images
+        k = min(im.background_points, self.budget // 5)
+        if k < 100:
+            return params
+        pts, cols = background.sphere_points(self.scene, k, im.background_radius, rng)
+        bg = init_params(self.scene, self.cfg, rng, (pts, cols))
+        self.sizing["background_sphere"] = {"points": k, "radius": round(background.sphere_radius(
+            self.scene, im.background_radius), 4)}
+        return {name: torch.cat([params[name].detach(), bg[name].detach()]) for name in params}
+
+    def near_planes(self) -> list[float]:
+        pts = self.init_points[0] if self.init_points is not None else self.scene.points
+        return culling.near_planes(pts, self.views.cams) if len(pts) >= 100 else []
 
     def new_divergence(self) -> rules.Divergence:
         ev, b = self.cfg.eval, self.cfg.budget
@@ -174,7 +206,7 @@ class Trainer(TrainingLoop):
 
     @torch.no_grad()
     def render_np(self, cam: Camera, sh_degree: int | None = None, scale: float = 1.0) -> np.ndarray:
-        bg = torch.ones(3) if self.bg_name == "white" else torch.zeros(3)
+        bg = torch.ones(3) if self.eval_bg == "white" else torch.zeros(3)
         img, _ = render(self.params, self.camt(cam, scale), self.backend, bg.to(self.dev),
                         self.sh_degree(self.fraction()) if sh_degree is None else sh_degree)
         return img.clamp(0, 1).cpu().numpy()
@@ -286,11 +318,21 @@ class Trainer(TrainingLoop):
             camt = self.camt(cam, scale)
             bg = _bg_tensor(self.bg_name, self.gen).to(self.dev)
             self.opt.lrs.update(self.lrs(f))
+            masks = self.views.masks(scale)
+            m = masks[i].to(self.dev) if masks and masks[i] is not None else None
+            if self.bg_name == "random" and m is not None:
+                gt = gt + bg * (1.0 - m)  # loaded on black: the step's colour shows through where alpha is < 1
         rp, dpose = self.poses.moved(i, p) if self.poses is not None else (p, None)
         image, info = render(rp, camt, self.backend, bg, self.sh_degree(f), timer=tm, tile_mask=None)
         with tm("loss"):
+            if self.appearance is not None:
+                image = self.appearance.apply(i, image)
+            if self.modes["masks"] == "loss" and m is not None:
+                image = image * m + gt * (1.0 - m)  # masked-out pixels cost nothing and pass no gradient
             loss = l1_ssim_loss(image, gt, cfg.optim.ssim_weight if f >= cfg.optim.ssim_from_frac else 0.0,
                                 self.backend)
+            if self.appearance is not None:
+                loss = loss + self.appearance.penalty(i)
         if not torch.isfinite(loss):
             self.back_off(f"loss {loss.item()}")
             return False
@@ -307,6 +349,8 @@ class Trainer(TrainingLoop):
             if self.sh_rows is not None and p["shN"].grad is not None:
                 p["shN"].grad[self.sh_rows:] = 0.0  # view-independent rows stay so
             self.opt.step()
+            if self.appearance is not None:
+                self.appearance.step(self.divergence.lr_mult)
             if dpose is not None:
                 self.poses.step(i, dpose.grad, 0.1 ** f)
         self.step += 1
@@ -320,6 +364,31 @@ class Trainer(TrainingLoop):
             with self.timer("densify"):
                 self.params = self.strategy.densify(self.params, self.opt, self.budget, f, self.step, self.extent,
                                                     self.gen)
+                self.cull()
+
+    def cull(self) -> None:
+        """Drops the gaussians that only masked-out pixels see (prune_masked) and the floaters in front of
+        the views' near planes (prune_near), after each densification round."""
+        if not (self.modes["prune_masked"] or self.modes["prune_near"]):
+            return
+        means = self.params["means"].detach()
+        drop = torch.zeros(len(means), dtype=torch.bool, device=means.device)
+        scale = self.res_scale(0.0)  # the smallest level: a centre's pixel needs no detail
+        cams = self.views.level(scale)[0]
+        if self.modes["prune_masked"]:
+            out = culling.outside_masks(means, cams, self.views.masks(scale))
+            self.culled["masked"] += int(out.sum())
+            drop |= out
+        if self.modes["prune_near"]:
+            if self.nears is None:
+                self.nears = self.near_planes()
+            if self.nears:
+                near = culling.before_near(means, self.views.cams[: len(self.nears)], self.nears) & ~drop
+                self.culled["near"] += int(near.sum())
+                drop |= near
+        if drop.any() and not drop.all():
+            self.params = keep_rows(self.params, self.opt, ~drop)
+            self.strategy.reset(self.n)
 
     def progress(self, f: float) -> None:
         self.ctx.progress(f, "training", step=self.step, psnr=self.curve[-1]["psnr"] if self.curve else None,

@@ -10,54 +10,68 @@ import torch
 
 from worker.evaluate import psnr
 from worker.gaussians.config import GaussiansConfig
-from worker.scene import Camera, load_image
+from worker.scene import Camera, load_image, load_mask
 
 
 class Views:
-    """Training images, cached per resolution level (float32 H×W×3 tensors)."""
+    """Training images, cached per resolution level (float32 H×W×3 tensors), and their masks (H×W×1, or
+    None for a view without one) where `with_masks` asks for them."""
 
-    def __init__(self, cams: list[Camera], background: str | None, base_factor: float):
+    def __init__(self, cams: list[Camera], background: str | None, base_factor: float, with_masks: bool = False):
         self.cams = cams
         self.background = background
         self.base = base_factor
+        self.with_masks = with_masks
         self.cache: dict[float, tuple[list[Camera], list[torch.Tensor]]] = {}
+        self.mask_cache: dict[float, list[torch.Tensor | None]] = {}
 
     def preload(self, scales: list[float]) -> None:
         """Decode every image once and resize it (area averaging) to every level of the schedule."""
         import cv2
 
         full = [load_image(c, self.background) for c in self.cams]
+        full_masks = [load_mask(c) for c in self.cams] if self.with_masks else []
         for scale in scales:
             f = self.base * scale
             if f in self.cache:
                 continue
             cams = [c.scaled(f) if f != 1.0 else c for c in self.cams]
-            imgs = []
-            for im, c in zip(full, cams, strict=True):
+            imgs, masks = [], []
+            for i, c in enumerate(cams):
+                im = full[i]
                 if (im.shape[1], im.shape[0]) != (c.width, c.height):
                     im = cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
                 imgs.append(torch.from_numpy(np.ascontiguousarray(im, dtype=np.float32)))
+                if self.with_masks:
+                    m = full_masks[i]
+                    if m is not None and (m.shape[1], m.shape[0]) != (c.width, c.height):
+                        m = cv2.resize(m, (c.width, c.height), interpolation=cv2.INTER_AREA)[..., None]
+                    masks.append(None if m is None else torch.from_numpy(np.ascontiguousarray(m)))
             self.cache[f] = (cams, imgs)
+            self.mask_cache[f] = masks
 
     def extend(self, cams: list[Camera]) -> None:
         """Appends views (their images decoded at every level already cached): indices of the others stay."""
         levels = sorted(self.cache)
-        more = Views(cams, self.background, 1.0)  # keyed by the same factors as this cache
+        more = Views(cams, self.background, 1.0, self.with_masks)  # keyed by the same factors as this cache
         more.preload(levels)
         for f in levels:
             c0, i0 = self.cache[f]
             c1, i1 = more.cache[f]
             self.cache[f] = (c0 + c1, i0 + i1)
+            self.mask_cache[f] = self.mask_cache.get(f, []) + more.mask_cache.get(f, [])
         self.cams = self.cams + cams
 
     def level(self, scale: float) -> tuple[list[Camera], list[torch.Tensor]]:
         f = self.base * scale
         if f not in self.cache:
-            cams = [c.scaled(f) if f != 1.0 else c for c in self.cams]
-            imgs = [torch.from_numpy(load_image(c0, self.background, (c.width, c.height)))
-                    for c0, c in zip(self.cams, cams, strict=True)]
-            self.cache[f] = (cams, imgs)
+            self.preload([scale])
         return self.cache[f]
+
+    def masks(self, scale: float) -> list[torch.Tensor | None]:
+        """The masks at a level (empty where masks were not asked for)."""
+        self.level(scale)
+        return self.mask_cache.get(self.base * scale, [])
 
 
 class HeldOut:
