@@ -10,10 +10,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server import problems, tickets
-from server.auth import FailedAuthLimiter
+from server import problems, shared_auth, tickets
+from server.auth import FailedAuthLimiter, forget_cached
 from server.security import HeaderPolicy, SecurityHeaders, TokenInUrlGuard, install_log_redaction
 from worker.runtime import webhooks
 from worker.settings import REPO_ROOT, Settings, get_settings
@@ -29,7 +30,7 @@ class AppState:
     settings: Settings
     db: Database
     storage: Storage
-    auth_limiter: FailedAuthLimiter
+    auth_limiter: FailedAuthLimiter | shared_auth.RedisFailedAuthLimiter
     ticket_key: bytes = b""  # signs stream tickets (server/tickets.py)
     header_policy: HeaderPolicy = field(default_factory=HeaderPolicy)
     renderers: dict = field(default_factory=dict)  # job id -> (checkpoint stamp, renderer)
@@ -47,16 +48,20 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         # Webhook deliveries are sent from the API process, which every deployment runs (workers only write
         # them, with the job's terminal transition): worker/runtime/webhooks.py.
         sweeper = webhooks.Sweeper(settings, db).start()
+        listener = (shared_auth.RevocationListener(settings.queue, forget_cached).start()
+                    if shared_auth.is_redis(settings.queue) else None)
         try:
             yield
         finally:
             sweeper.stop()
+            if listener:
+                listener.stop()
 
     app = FastAPI(title="Photofield API", version="1.0.0", docs_url="/api/docs", redoc_url=None,
                   openapi_url="/api/openapi.json", lifespan=lifespan)
     policy = HeaderPolicy()  # HeaderPolicy(framing={"/embed/": "*"}) once an embed route exists
     app.state.pf = AppState(settings, db, Storage(settings.data_dir),
-                            FailedAuthLimiter(settings.limits.failed_auth_per_minute),
+                            _limiter(settings),
                             ticket_key=tickets.load_key(settings.data_dir), header_policy=policy)
     install_log_redaction()
     # The last added runs first: security headers on every response, CORS, then the token-in-URL guard.
@@ -68,6 +73,7 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.add_exception_handler(problems.Problem, problems.on_problem)
     app.add_exception_handler(StarletteHTTPException, problems.on_http)
     app.add_exception_handler(RequestValidationError, problems.on_validation)
+    app.add_exception_handler(DBAPIError, problems.on_database_error)
     app.add_exception_handler(Exception, problems.on_unhandled)
 
     from server.routes import artifacts, jobs, ops, scenes, stream, uploads
@@ -77,6 +83,15 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
         app.include_router(module.router, prefix=API)
     _mount_web(app)
     return app
+
+
+def _limiter(settings: Settings):
+    """Failed authentications counted per client address: in Redis where the deployment has it (every API
+    process shares the window), else in this process."""
+    local = FailedAuthLimiter(settings.limits.failed_auth_per_minute)
+    if shared_auth.is_redis(settings.queue):
+        return shared_auth.RedisFailedAuthLimiter(settings.limits.failed_auth_per_minute, settings.queue, local)
+    return local
 
 
 def _mount_web(app: FastAPI) -> None:

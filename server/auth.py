@@ -46,7 +46,11 @@ def list_tokens(db: Database) -> list[dict]:
                  "created_at": t.created_at.isoformat(), "revoked": t.revoked_at is not None} for t, o in rows]
 
 
-def revoke_token(db: Database, token_id: str) -> bool:
+def revoke_token(db: Database, token_id: str, queue_url: str | None = None) -> bool:
+    """Revoke by id or prefix. With a Redis queue URL, every API process drops the token from its cache at
+    once (server/shared_auth.py); otherwise within the cache's lifetime."""
+    from server.shared_auth import publish_revocation
+
     with db.session() as s:
         t = s.get(Token, token_id)
         if t is None:
@@ -54,8 +58,10 @@ def revoke_token(db: Database, token_id: str) -> bool:
         if t is None:
             return False
         t.revoked_at = utcnow()
-        _forget_cached(t.token_hash)
-        return True
+        token_hash = t.token_hash
+    forget_cached(token_hash)
+    publish_revocation(queue_url, token_hash)  # after the commit: a process that re-reads sees it revoked
+    return True
 
 
 @dataclass(frozen=True)
@@ -149,7 +155,7 @@ def lookup(db: Database, secret: str) -> Principal | None:
     return principal
 
 
-def _forget_cached(token_hash: str | None = None) -> None:
+def forget_cached(token_hash: str | None = None) -> None:
     with _cache_lock:
         if token_hash is None:
             _cache.clear()

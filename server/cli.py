@@ -245,7 +245,7 @@ def token_revoke(token_id: str, data: Path | None = typer.Option(None, help="Dat
     settings = _settings(data)
     db = Database(settings.db_url)
     db.migrate()
-    if not revoke_token(db, token_id):
+    if not revoke_token(db, token_id, settings.queue):
         typer.echo(f"no token {token_id}", err=True)
         raise typer.Exit(1)
     typer.echo("revoked")

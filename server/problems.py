@@ -63,3 +63,24 @@ async def on_unhandled(request: Request, exc: Exception) -> JSONResponse:
     headers = policy.as_dict(request.url.path) if policy else None
     return problem_response(500, "An unexpected error occurred.", "INTERNAL", "Report the request time and path.",
                             headers=headers)
+
+
+def database_unreachable(exc: BaseException) -> bool:
+    """A lost or refused database connection (a restart, a failover), as opposed to a bad query."""
+    from sqlalchemy import exc as sa
+
+    return isinstance(exc, (sa.OperationalError, sa.InterfaceError)) or (
+        isinstance(exc, sa.DBAPIError) and bool(exc.connection_invalidated))
+
+
+async def on_database_error(request: Request, exc: Exception) -> JSONResponse:
+    """503 with Retry-After while the database cannot be reached: the client should retry, nothing is lost
+    (the pool's pre-ping reconnects once it is back). Other database errors stay 500s."""
+    if not database_unreachable(exc):
+        return await on_unhandled(request, exc)
+    import logging
+
+    logging.getLogger("photofield.server").warning("database unreachable: %s", str(exc).splitlines()[0][:200])
+    return problem_response(503, "The database is unreachable; retry shortly.", "DATABASE_UNAVAILABLE",
+                            "The service's database is restarting or unreachable; retry in a few seconds.",
+                            headers={"Retry-After": "5"})

@@ -14,6 +14,8 @@ HINTS: dict[str, str] = {
     "SFM_NO_RECONSTRUCTION": "Photos must overlap: walk around the object taking a photo every 10-15 degrees.",
     "SFM_LOW_REGISTRATION": "Some photos could not be placed: add photos that bridge the gaps, or remove unrelated ones.",
     "SFM_MULTIPLE_COMPONENTS": "The photos form separate groups: add photos connecting them. The largest group was used.",
+    "SFM_INCONSISTENT": "The cameras found do not agree with the photos' pairwise geometry (often a textureless "
+                        "or repetitive subject): add photos with more texture or overlap, or supply known poses.",
     "CAMERA_MODEL_UNSUPPORTED": "Use a perspective camera (no fisheye/360), or undistort the images first.",
     "POSES_INVALID": "Check the pose file: matrices must be finite, cameras distinct, and every image present.",
     "OUT_OF_MEMORY": "Use a smaller preset or a lower resolution.",

@@ -7,6 +7,7 @@ already present under out_dir (or in the scene's SfM cache) is reused, training 
 
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 import time
@@ -82,6 +83,18 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
         report["status"] = "failed"
         report["error"] = PipelineError("OUT_OF_MEMORY", f"Ran out of memory: {e}").to_dict()
         raise PipelineError("OUT_OF_MEMORY", "Ran out of memory.") from e
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            report["status"] = "failed"
+            report["error"] = {"code": "INTERNAL", "message": f"{type(e).__name__}: {e}",
+                               "hint": "An unexpected error: report the job id."}
+            raise
+        # the checkpoints were written atomically: the last whole one stays, and a retry resumes from it
+        err = PipelineError("DISK_FULL", f"The disk filled up: {e}",
+                            hint="Free space on the data volume, then retry the job: it resumes from its last "
+                                 "checkpoint.")
+        report["status"], report["error"] = "failed", err.to_dict()
+        raise err from e
     except Exception as e:
         report["status"] = "failed"
         report["error"] = {"code": "INTERNAL", "message": f"{type(e).__name__}: {e}",
@@ -92,7 +105,11 @@ def reconstruct(req: ReconstructRequest, ctx: StageContext) -> dict[str, Any]:
         report["warnings"] = [w.to_dict() for w in ctx.warnings]
         report["total_seconds"] = time.perf_counter() - t_all
         report["peak_rss_bytes"] = peak_rss_bytes()
-        write_json(out / "report.json", report)
+        try:
+            write_json(out / "report.json", report)
+        except OSError as e:  # a full disk: the job's outcome still reaches the job table
+            if e.errno != errno.ENOSPC:
+                raise
     return report
 
 

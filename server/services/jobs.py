@@ -73,7 +73,9 @@ def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreat
         s.flush()
         jobstate.add_event(s, job.id, "state", {"state": "queued"})
         out = job_out(job)
-    queue.enqueue(st.settings.queue, job.pool, job.id)  # after the commit: a worker may claim it at once
+    # after the commit: a worker may claim it at once. With the broker down the job stays queued in the
+    # table (the truth) and the workers' queue sweeper enqueues it when the broker is back.
+    queue.try_enqueue(st.settings.queue, job.pool, job.id)
     return out
 
 
@@ -119,7 +121,7 @@ def retry_job(st: AppState, p: Principal, job_id: str) -> schemas.Job:
     """Re-queues a failed or canceled job (it resumes from its last checkpoint); 409 otherwise."""
     def requeue() -> None:
         job = jobstate.retry(st.db, job_id)
-        queue.enqueue(st.settings.queue, job.pool, job.id)
+        queue.try_enqueue(st.settings.queue, job.pool, job.id)
 
     return _transition(st, p, job_id, requeue)
 

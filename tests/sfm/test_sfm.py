@@ -27,16 +27,6 @@ def ctx_for(tmp: Path, **kw) -> StageContext:
     return StageContext(out_dir=tmp, threads=THREADS, **kw)
 
 
-@pytest.fixture(scope="module")
-def temple_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("temple")
-    events: list = []
-    ctx = ctx_for(tmp, on_event=lambda k, d: events.append((k, d)))
-    ing = ingest(TEMPLE, tmp / "ingest", IngestConfig(), ctx)
-    scene = run_sfm(ing, tmp / "sfm", PRESETS["balanced"], ctx)
-    return tmp, ing, scene, events
-
-
 def test_temple_16_of_16_accurate(temple_run):
     tmp, ing, scene, _ = temple_run
     assert len(scene.cameras) == 16
@@ -66,6 +56,9 @@ def test_temple_output_contract(temple_run):
     assert intr["principal_point"] == "refined" and intr["test"]["statistic"] > intr["test"]["limit"] > 13
     assert all(c["plausible"] for c in intr["cameras"]) and intr["fixed"]["cameras"][0]["pp_offset"] == [0, 0]
     assert rep["repeatability"]["seed"] == 0 and rep["repeatability"]["deterministic"] is True
+    cons = rep["consistency"]  # the model agrees with its image pairs (worker/sfm/consistency.py)
+    assert cons["consistent"] and cons["pairs"] > 20 and cons["disagreeing_share"] <= cons["max_share"]
+    assert cons["cameras_inside"] == [] and "consistency" in rep["timings"]
     # PINHOLE cameras over undistorted images written under sfm/images, all train
     import cv2
 

@@ -20,6 +20,8 @@ from worker.settings import get_settings
 from worker.storage import Storage
 from worker.store import Database, Image, Job, Scene, utcnow
 
+DISK_FULL_EXIT = 28  # ENOSPC: the exit status of a child that could not write result.json on a full disk
+
 
 class JobContext(StageContext):
     """StageContext that writes progress and events to the job table (throttled)."""
@@ -29,6 +31,8 @@ class JobContext(StageContext):
         self.db, self.job_id = db, job_id
         self._last_write = 0.0
         self._stage_t0 = time.monotonic()
+        self._unsent: list[tuple[str, dict[str, Any], float]] = []
+        self._db_away = False
         self.on_event = self._record
 
     def _record(self, kind: str, data: dict[str, Any]) -> None:
@@ -36,6 +40,25 @@ class JobContext(StageContext):
         if kind == "progress" and now - self._last_write < 1.0 and data.get("progress", 0) < 1.0:
             return  # at most one progress write a second
         self._last_write = now
+        from sqlalchemy.exc import DBAPIError
+
+        try:
+            while self._unsent:
+                self._write(*self._unsent[0])
+                self._unsent.pop(0)
+            self._write(kind, data, now)
+        except DBAPIError as e:
+            # The database is away (a restart): the job goes on. Progress is dropped (the next one replaces
+            # it); stages, warnings and log lines are kept and written once it answers again.
+            if kind != "progress":
+                self._unsent.append((kind, data, now))
+            if not self._db_away:
+                print(f"database unreachable, job continues: {str(e).splitlines()[0][:200]}", flush=True)
+            self._db_away = True
+            return
+        self._db_away = False
+
+    def _write(self, kind: str, data: dict[str, Any], now: float) -> None:
         with self.db.session() as s:
             job = s.get(Job, self.job_id)
             if kind == "stage":
@@ -61,8 +84,13 @@ class JobContext(StageContext):
             add_event(s, self.job_id, kind, data)
 
     def _cancel_requested(self) -> bool:
-        with self.db.session() as s:
-            return bool(s.get(Job, self.job_id).cancel_requested)
+        from sqlalchemy.exc import DBAPIError
+
+        try:
+            with self.db.session() as s:
+                return bool(s.get(Job, self.job_id).cancel_requested)
+        except DBAPIError:
+            return False  # database away: a cancel reaches the job through its worker's heartbeat as well
 
 
 def materialise_inputs(db: Database, storage: Storage, job: Job) -> Path:
@@ -167,7 +195,16 @@ def main(job_id: str) -> int:
     report_path = out / "report.json"
     if report_path.exists():
         result["report"] = json.loads(report_path.read_text()).get("status")
-    write_json(out / "result.json", result)
+    try:
+        write_json(out / "result.json", result)
+    except OSError as e:
+        import errno
+
+        if e.errno == errno.ENOSPC:
+            # no room even for the result: the worker reads the exit status (os._exit: flushing the log's
+            # buffer on the way out would fail as well and turn the status into 120)
+            os._exit(DISK_FULL_EXIT)
+        raise
     return 0
 
 

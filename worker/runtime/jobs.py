@@ -162,3 +162,16 @@ def reap(db: Database, max_attempts: int) -> list[tuple[str, str]]:
                 add_event(s, job.id, "log", {"message": f"lease expired (worker {job.worker_id} lost); re-queued"})
                 requeue.append((job.id, job.pool))
     return requeue
+
+
+def queued(db: Database) -> list[tuple[str, str]]:
+    """[(job_id, pool)] of every queued job, oldest first: what the queue should hold."""
+    with db.session() as s:
+        return [(i, p) for i, p in s.execute(select(Job.id, Job.pool).where(Job.state == "queued")
+                                              .order_by(Job.created_at)).all()]
+
+
+def note(db: Database, job_id: str, message: str) -> None:
+    """A log event on the job (what the runtime did to it)."""
+    with db.session() as s:
+        add_event(s, job_id, "log", {"message": message})

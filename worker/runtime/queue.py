@@ -6,9 +6,12 @@ jobs) and `gpu` (training); a CPU-only deployment runs the gpu queue on its CPU 
 
 from __future__ import annotations
 
+import logging
 from functools import lru_cache
 
 from huey import Huey, PriorityRedisHuey, SqliteHuey
+
+log = logging.getLogger("photofield.queue")
 
 POOLS = ("cpu", "gpu")
 
@@ -38,6 +41,22 @@ def pool_for(method: str) -> str:
 def enqueue(queue_url: str, pool: str, job_id: str, priority: int = 0) -> None:
     huey = get_huey(queue_url, pool)
     huey.enqueue(huey.photofield_run_job.s(job_id, priority=priority))
+
+
+def try_enqueue(queue_url: str, pool: str, job_id: str) -> bool:
+    """Enqueue, or log and return False when the broker is down: the job row is already committed as
+    `queued`, and the workers' queue sweeper puts it back on the queue once the broker answers."""
+    try:
+        enqueue(queue_url, pool, job_id)
+        return True
+    except Exception as e:  # redis.ConnectionError, sqlite3.OperationalError, ...
+        log.warning("could not enqueue job %s on %s (%s); the queue sweeper will", job_id, pool, e)
+        return False
+
+
+def pending_ids(queue_url: str, pool: str) -> set[str]:
+    """The job ids of the messages waiting on a pool's queue."""
+    return {t.args[0] for t in get_huey(queue_url, pool).pending() if t.args}
 
 
 def dequeue(queue_url: str, pool: str) -> str | None:

@@ -21,6 +21,7 @@ from sqlalchemy import select
 
 from worker.context import pick_device
 from worker.runtime import jobs, queue
+from worker.runtime.child import DISK_FULL_EXIT
 from worker.runtime.procs import die_with_parent
 from worker.settings import Settings
 from worker.storage import Storage
@@ -70,6 +71,7 @@ class Worker:
         self.device = pick_device(settings.device)
         self.stop = threading.Event()
         self.running: dict[str, threading.Thread] = {}
+        self._missing: set[str] = set()  # queued jobs not on the queue at the last sweep
         self.lock = threading.Lock()
 
     # -- lifecycle -----------------------------------------------------------------------------------
@@ -83,14 +85,20 @@ class Worker:
         try:
             while not self.stop.is_set():
                 now = time.monotonic()
-                if now - last_beat >= self.settings.heartbeat_seconds:
-                    self._beat()
-                    last_beat = now
-                if now - last_reap >= self.settings.reaper_seconds:
-                    self.reap()
-                    last_reap = now
-                if not self._take_one():
-                    self.stop.wait(0.5)
+                try:
+                    if now - last_beat >= self.settings.heartbeat_seconds:
+                        last_beat = now
+                        self._beat()
+                    if now - last_reap >= self.settings.reaper_seconds:
+                        last_reap = now
+                        self.reap()
+                    if not self._take_one():
+                        self.stop.wait(0.5)
+                except Exception as e:
+                    # The broker or the database is away (restarting): keep the jobs running here, try again
+                    # shortly; a message taken but not claimed comes back through the queue sweeper.
+                    log.warning("worker loop: %s: %s; retrying", type(e).__name__, e)
+                    self.stop.wait(1.0)
         finally:
             for t in list(self.running.values()):
                 t.join(timeout=self.settings.cancel_grace_seconds * 2 + 5)
@@ -102,10 +110,30 @@ class Worker:
     def reap(self) -> None:
         try:
             for job_id, pool in jobs.reap(self.db, self.settings.max_attempts):
-                queue.enqueue(self.settings.queue, pool, job_id)
+                queue.try_enqueue(self.settings.queue, pool, job_id)
+            self._sweep_queue()
             self._sweep_uploads()
-        except Exception:
-            log.exception("reaper failed")
+        except Exception as e:
+            log.warning("reaper: %s: %s", type(e).__name__, e)
+
+    def _sweep_queue(self) -> None:
+        """Queued jobs the queue does not hold (a broker restarted without persistence, an enqueue made while
+        it was down, a message taken by a worker that died before its claim) go back on it. A job is put back
+        only when it was missing at two sweeps in a row, so one taken a moment ago and being claimed is left
+        alone; a duplicate message is harmless anyway (the claim is a guarded UPDATE)."""
+        want = jobs.queued(self.db)
+        held: dict[str, set[str]] = {}
+        missing: set[str] = set()
+        for job_id, pool in want:
+            if pool not in held:
+                held[pool] = queue.pending_ids(self.settings.queue, pool)
+            if job_id in held[pool]:
+                continue
+            missing.add(job_id)
+            if job_id in self._missing:
+                queue.enqueue(self.settings.queue, pool, job_id)
+                jobs.note(self.db, job_id, f"queued but not on the {pool} queue: re-enqueued by the sweeper")
+        self._missing = missing - self._missing  # put back now: not again at the next sweep
 
     def _sweep_uploads(self) -> None:
         """Chunked uploads abandoned for longer than upload_ttl_seconds: their parts are deleted."""
@@ -225,27 +253,54 @@ class Worker:
                         "(PHOTOFIELD_JOB_MEMORY_BYTES).",
                 "details": {"budget_bytes": budget, "rss_bytes": oom}}}
         if result is None:
-            if cancel_at is not None:
-                result = {"state": "canceled", "error": {"code": "CANCELED", "message": "Canceled on request.",
-                                                         "hint": ""}}
-            elif proc.returncode == -signal.SIGKILL:
-                result = {"state": "failed", "error": {
-                    "code": "OUT_OF_MEMORY", "message": "The job's process was killed (out of memory).",
-                    "hint": "Use a smaller preset or a lower resolution.",
-                    "details": {"budget_bytes": self.settings.job_memory_bytes}}}
-            else:
-                result = {"state": "failed", "error": {
-                    "code": "INTERNAL", "message": f"The job's process exited with {proc.returncode}.",
-                    "hint": "See the job's log."}}
+            result = self._exit_result(proc.returncode, cancel_at is not None)
         if result["state"] == "canceled":
             _clean_partial(job_dir)
-        register_artifacts(self.db, job_id, job_dir)
-        jobs.finish(self.db, job_id, self.id, result["state"], error=result.get("error"),
-                    metrics=result.get("metrics"))
+        def record() -> None:
+            register_artifacts(self.db, job_id, job_dir)
+            jobs.finish(self.db, job_id, self.id, result["state"], error=result.get("error"),
+                        metrics=result.get("metrics"))
+
+        _while_database_away(record, self.settings.lease_seconds * 4)
+
+    def _exit_result(self, returncode: int, canceled: bool) -> dict:
+        """The outcome of a child that left no result.json."""
+        if canceled:
+            return {"state": "canceled", "error": {"code": "CANCELED", "message": "Canceled on request.",
+                                                   "hint": ""}}
+        if returncode == DISK_FULL_EXIT:
+            return {"state": "failed", "error": {
+                "code": "DISK_FULL", "message": "The disk filled up (the job could not even write its result).",
+                "hint": "Free space on the data volume, then retry the job: it resumes from its last checkpoint."}}
+        if returncode == -signal.SIGKILL:
+            return {"state": "failed", "error": {
+                "code": "OUT_OF_MEMORY", "message": "The job's process was killed (out of memory).",
+                "hint": "Use a smaller preset or a lower resolution.",
+                "details": {"budget_bytes": self.settings.job_memory_bytes}}}
+        return {"state": "failed", "error": {
+            "code": "INTERNAL", "message": f"The job's process exited with {returncode}.",
+            "hint": "See the job's log."}}
 
     def _cancel_requested(self, job_id: str) -> bool:
         with self.db.session() as s:
             return bool(s.execute(select(Job.cancel_requested).where(Job.id == job_id)).scalar_one_or_none())
+
+
+def _while_database_away(fn, seconds: float) -> None:
+    """Run fn, retrying while the database cannot be reached (a restart), for up to `seconds`. Past that the
+    job's lease has run out and the reaper gives it to another worker, which resumes it."""
+    from sqlalchemy.exc import DBAPIError
+
+    deadline = time.monotonic() + seconds
+    while True:
+        try:
+            fn()
+            return
+        except DBAPIError as e:
+            if time.monotonic() > deadline:
+                raise
+            log.warning("database unreachable (%s); retrying", str(e).splitlines()[0][:200])
+            time.sleep(1.0)
 
 
 def _tree_rss(pid: int) -> int:

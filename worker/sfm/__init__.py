@@ -79,6 +79,8 @@ def run_sfm(ingested, out_dir: Path, config: SfmConfig, ctx: StageContext) -> Sc
                                                               refine_pp, report))
         report["repeatability"] = repeatability(config, threads, report.get("mapper"))
         reg_names, warnings = _check_registration(best, best_recs, names, n, config, out_dir, report)
+        if config.consistency_check:
+            stage("consistency", lambda: _check_consistency(best, db, config, report, ctx))
         ctx.progress(0.85, "undistorting")
         scene = stage("undistort", lambda: _undistort_to_scene(best, out_dir / "sparse" / "0", image_root,
                                                                out_dir, names, ingested, ctx, threads))
@@ -121,6 +123,16 @@ def _require_reconstruction(best, n: int, report: dict[str, Any]) -> None:
                             f"{report['matching'].get('verified_pairs', 0)} image pairs matched.",
                             details={"verified_pairs": report["matching"].get("verified_pairs", 0),
                                      "total": n})
+
+
+def _check_consistency(best, db: Path, config: SfmConfig, report: dict[str, Any], ctx: StageContext) -> None:
+    """SFM_INCONSISTENT, rather than training on them, when the cameras disagree with the image pairs'
+    two-view geometries or sit inside the points (worker.sfm.consistency); the record in report.json."""
+    from worker.sfm.consistency import check, require_consistent
+
+    ctx.progress(0.83, "checking the model against its image pairs")
+    report["consistency"] = check(best, db, config)
+    require_consistent(report["consistency"])
 
 
 def _check_registration(best, best_recs: list, names: dict[str, str], n: int, config: SfmConfig,

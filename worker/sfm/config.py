@@ -50,6 +50,18 @@ class SfmConfig:
     warn_ratio: float = option(0.8, "registered fraction under which SFM_LOW_REGISTRATION warns", offered=False)
     fail_ratio: float = option(0.4, "registered fraction under which SFM_LOW_REGISTRATION fails", offered=False)
     min_model_size: int = option(3, "fewest registered images a model may have", offered=False)
+    # the consistency check (worker.sfm.consistency): off with consistency_check=False
+    consistency_check: bool = option(True, "fail SFM_INCONSISTENT when the model disagrees with its image pairs",
+                                     offered=False)
+    consistency_pair_deg: float = option(10.0, "relative-rotation disagreement (deg) over which a pair disagrees",
+                                         offered=False)
+    consistency_max_share: float = option(0.5, "share of disagreeing pairs over which the model is inconsistent",
+                                          offered=False)
+    consistency_min_inliers: int = option(15, "fewest inlier matches a pair needs to be compared", offered=False)
+    consistency_near_fraction: float = option(0.1, "a point nearer a camera than this fraction of its median "
+                                              "depth counts as near it", offered=False)
+    consistency_near_share: float = option(0.01, "share of all points near a camera over which it sits inside "
+                                           "them", offered=False)
     seed: int = option(0, "random seed", offered=False)
     threads: int = option(0, "threads (0: the context's threads, or the free cores)", offered=False)
     undistort: bool = option(True, "undistort the images to PINHOLE cameras for training", offered=False)

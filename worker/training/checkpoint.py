@@ -11,12 +11,26 @@ import torch
 
 
 def save_atomic(path: Path, state: dict[str, Any]) -> None:
-    """torch.save to a temporary file beside `path`, then rename over it (atomic on one filesystem)."""
+    """torch.save to a temporary file beside `path`, fsync it, rename it over `path` (atomic on one
+    filesystem) and fsync the folder: after a crash or power loss `path` holds the old state or the new one,
+    whole. A failed write (ENOSPC: the disk filled) removes the temporary file and leaves `path` as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # the rename itself reaches the disk
+    finally:
+        os.close(fd)
 
 
 def furthest_state(paths: list[Path], map_location: str | None = None,
