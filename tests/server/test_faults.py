@@ -118,7 +118,7 @@ def test_redis_restart_loses_no_job_and_runs_none_twice(tmp_path, pg_url, datase
     try:
         with api_and_workers(tmp_path, pg_url, broker.url) as (srv, workers), \
                 httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {srv.token}"}, timeout=60) as c:
-            scenes = [upload_temple(c, datasets, n=8) for _ in range(2)]
+            scenes = [upload_temple(c, datasets) for _ in range(2)]
             ids = [c.post(f"/api/v1/scenes/{scenes[k % 2]}/jobs", json={"method": "sfm"}).json()["id"]
                    for k in range(4)]
             deadline = time.monotonic() + 120
@@ -135,7 +135,7 @@ def test_redis_restart_loses_no_job_and_runs_none_twice(tmp_path, pg_url, datase
             time.sleep(3)
             broker.start()  # empty
             finals = [wait_job(lambda p: c.get(p), i, timeout=400) for i in ids]
-            assert [f["state"] for f in finals] == ["succeeded"] * len(ids), finals
+            assert [(f["state"], f["error"]) for f in finals] == [("succeeded", None)] * len(ids), finals
             assert all(w.poll() is None for w in workers), "a worker died with the broker"
             for f in finals:
                 evs = events_of(c, f["id"])
