@@ -195,17 +195,21 @@ def main(job_id: str) -> int:
     report_path = out / "report.json"
     if report_path.exists():
         result["report"] = json.loads(report_path.read_text()).get("status")
+    _write_result(out, result)
+    return 0
+
+
+def _write_result(out: Path, result: dict[str, Any]) -> None:
+    """result.json for the supervising worker; on a full disk, the exit status says DISK_FULL instead."""
     try:
         write_json(out / "result.json", result)
     except OSError as e:
         import errno
 
         if e.errno == errno.ENOSPC:
-            # no room even for the result: the worker reads the exit status (os._exit: flushing the log's
-            # buffer on the way out would fail as well and turn the status into 120)
+            # os._exit: flushing the log's buffer on the way out would fail as well and make the status 120
             os._exit(DISK_FULL_EXIT)
         raise
-    return 0
 
 
 if __name__ == "__main__":

@@ -108,13 +108,15 @@ class Worker:
                     row.state, row.current_job = "stopped", None
 
     def reap(self) -> None:
-        try:
-            for job_id, pool in jobs.reap(self.db, self.settings.max_attempts):
-                queue.try_enqueue(self.settings.queue, pool, job_id)
-            self._sweep_queue()
-            self._sweep_uploads()
-        except Exception as e:
-            log.warning("reaper: %s: %s", type(e).__name__, e)
+        for step in (self._reap_leases, self._sweep_queue, self._sweep_uploads):
+            try:  # each on its own: a broker that is away must not stop the leases' reaping
+                step()
+            except Exception as e:
+                log.warning("reaper: %s: %s: %s", step.__name__, type(e).__name__, e)
+
+    def _reap_leases(self) -> None:
+        for job_id, pool in jobs.reap(self.db, self.settings.max_attempts):
+            queue.try_enqueue(self.settings.queue, pool, job_id)
 
     def _sweep_queue(self) -> None:
         """Queued jobs the queue does not hold (a broker restarted without persistence, an enqueue made while
