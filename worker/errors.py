@@ -16,6 +16,8 @@ HINTS: dict[str, str] = {
     "SFM_MULTIPLE_COMPONENTS": "The photos form separate groups: add photos connecting them. The largest group was used.",
     "STATIC_BACKGROUND": "Upload masks that keep only the object, or move the camera around the object instead of "
                          "turning the object.",
+    "SFM_INCONSISTENT": "The cameras found do not agree with the photos' pairwise geometry (often a textureless "
+                        "or repetitive subject): add photos with more texture or overlap, or supply known poses.",
     "CAMERA_MODEL_UNSUPPORTED": "Use a perspective camera (no fisheye/360), or undistort the images first.",
     "POSES_INVALID": "Check the pose file: matrices must be finite, cameras distinct, and every image present.",
     "OUT_OF_MEMORY": "Use a smaller preset or a lower resolution.",
