@@ -87,10 +87,11 @@ def test_random_background_leaves_less_opacity_outside_the_object(tmp_path, lego
     from worker.gaussians.backends import CamT, render
 
     outside = {}
+    small = replace(lego, cameras=[c.scaled(0.5) for c in lego.cameras])  # 50 px: many steps, cheaply
     for bg in ("white", "random"):
         # fog everywhere to start from: behind white it may turn white; behind random colours it must go
-        tr, m = _run(lego, tmp_path / bg, max_steps=200, background=bg, init_points="random", init_opacity=0.5,
-                     init_extent=1.0, init_random=3000)
+        tr, m = _run(small, tmp_path / bg, max_steps=800, background=bg, init_points="random", init_opacity=0.5,
+                     init_extent=1.0, init_random=2000)
         assert m["background"] == bg
         vals = []
         for c in tr.views.level(1.0)[0]:
