@@ -2,8 +2,8 @@
 (version 2, gzip; 6.4× smaller than splat.ply for the lego preview run, 13.2× for balanced), cameras.json.
 
 Everything is written in the input frame: `to_input` is a similarity (s·R, t) applied to positions, scales
-(log + log s), rotations (R·q) and camera poses. Degree-1 SH is rotated with R; higher bands are kept as is
-when R is the identity (the case for our normalisation, which only scales and shifts), else dropped.
+(log + log s), rotations (R·q) and camera poses; the SH bands are rotated with their Wigner-D matrices
+(worker/reframe.py; R is the identity for our normalisation, which only scales and shifts).
 """
 
 from __future__ import annotations
@@ -51,14 +51,10 @@ def to_input_frame(g: dict[str, np.ndarray], to_input: np.ndarray) -> dict[str, 
     q = g["quats"] / np.maximum(np.linalg.norm(g["quats"], axis=1, keepdims=True), 1e-12)
     out["quats"] = _quat_mul(_rotmat_to_quat(R)[None], q).astype(np.float32)
     if not np.allclose(R, np.eye(3), atol=1e-6) and g["shN"].shape[1]:
-        shN = np.zeros_like(g["shN"])
-        # band 1 basis is (-y, z, -x) · c: rotate the (x, y, z) coefficient vector with R
-        P = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], dtype=np.float64)  # (x,y,z) from (c1,c2,c3)
-        band = g["shN"][:, :3, :].astype(np.float64)  # [N,3 coeffs,3 rgb]
-        xyz = np.einsum("ij,njc->nic", P, band)
-        rot = np.einsum("ij,njc->nic", R, xyz)
-        shN[:, :3] = np.einsum("ji,njc->nic", P, rot)  # P is orthogonal
-        out["shN"] = shN.astype(np.float32)
+        from worker.reframe import sh_rotation
+
+        D = sh_rotation(R, g["shN"].shape[1])  # every band, with its Wigner-D matrix
+        out["shN"] = np.einsum("ij,njc->nic", D, g["shN"].astype(np.float64)).astype(np.float32)
     return out
 
 
