@@ -350,6 +350,60 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/continue:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [jobs]
+      summary: "Train longer: a new job on the same scene that resumes from this finished job's model"
+      description: >-
+        The job must have succeeded and kept its final checkpoint (gaussians and nerf). The new job has the
+        same method, preset and options, trains `seconds` more (its step count goes on from where this one
+        ended) and, for gaussians, may grow to `max_gaussians`. 409 when the job has not succeeded or has no
+        checkpoint; 422 for a method that cannot continue.
+      operationId: continueJob
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/ContinueCreate"}}}
+      responses:
+        "201": {description: The new job, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/transform:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    get:
+      tags: [artifacts]
+      summary: The job's view transform (crop, up, scale) that its exports are written in
+      description: >-
+        Until one is saved, the estimated one (`source: estimated`): the cameras' mean up refined by a ground
+        plane, no crop, scale 1. 409 while the job has no scene yet.
+      operationId: getTransform
+      responses:
+        "200": {description: The view transform, content: {application/json: {schema: {$ref: "#/components/schemas/ViewTransform"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+    put:
+      tags: [artifacts]
+      summary: Save the job's view transform; every export (splat.ply, scene.splat, scene.spz, meshes, cameras.json) follows it
+      description: >-
+        The originals are never rewritten: the aligned exports are made on demand from them and cached per
+        transform. 422 (problem+json) for a zero or non-finite up, a scale outside (0, 1e6], or a crop box
+        whose min is not below its max on every axis.
+      operationId: putTransform
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/ViewTransformIn"}}}
+      responses:
+        "200": {description: The saved transform, content: {application/json: {schema: {$ref: "#/components/schemas/ViewTransform"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/deliveries:
     parameters: [{$ref: "#/components/parameters/JobId"}]
     get:
@@ -428,7 +482,14 @@ paths:
     get:
       tags: [artifacts]
       summary: Download one artifact (Range requests supported)
+      description: >-
+        splat.ply, scene.splat, scene.spz, mesh.glb, mesh.ply, mesh.obj and cameras.json come in the aligned
+        frame of the job's view transform (GET /jobs/{id}/transform: cropped, +Z up, scaled) unless
+        `frame=original` asks for the file as the job wrote it, in the input frame; other artifacts have one
+        frame. The listing's `bytes` is the original's size.
       operationId: getArtifact
+      parameters:
+        - {name: frame, in: query, schema: {type: string, enum: [aligned, original], default: aligned}}
       responses:
         "200": {description: The file, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
         "206": {description: Partial content, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
@@ -699,6 +760,37 @@ components:
         expires_at: {type: string, format: date-time}
         job_id: {type: string}
         scope: {$ref: "#/components/schemas/TicketScope"}
+    ContinueCreate:
+      type: object
+      properties:
+        seconds: {type: number, minimum: 1, maximum: 86400, default: 60, description: "training seconds to add to where the job ended"}
+        max_gaussians: {type: integer, minimum: 0, maximum: 10000000, description: "gaussians: the new ceiling (never below the model's count)"}
+    CropBox:
+      type: object
+      required: [min, max]
+      properties:
+        min: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+        max: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+    ViewTransformIn:
+      type: object
+      description: "input → aligned: aligned = scale · R(up) · input + translation, where R(up) is the smallest rotation taking `up` (input frame) to +Z; the crop box is in the aligned frame"
+      properties:
+        up: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "the input-frame direction that becomes +Z (default: the estimated one)"}
+        scale: {type: number, exclusiveMinimum: 0, maximum: 1000000, default: 1}
+        translation: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+        crop: {oneOf: [{$ref: "#/components/schemas/CropBox"}, {type: "null"}]}
+    ViewTransform:
+      type: object
+      required: [up, scale, translation, source, matrix, key]
+      properties:
+        up: {type: array, items: {type: number}}
+        scale: {type: number}
+        translation: {type: array, items: {type: number}}
+        crop: {oneOf: [{$ref: "#/components/schemas/CropBox"}, {type: "null"}]}
+        source: {type: string, enum: [estimated, user]}
+        matrix: {type: array, items: {type: array, items: {type: number}}, description: "the 4×4 similarity input → aligned, row-major"}
+        key: {type: string, description: "the hash the aligned exports are cached under"}
+        estimate: {type: object, additionalProperties: true, description: "how the estimated up was found"}
     Artifact:
       type: object
       required: [name, bytes, media_type]

@@ -292,3 +292,40 @@ class Artifact(Body):
 
 class ArtifactList(Body):
     items: list[Artifact]
+
+
+# ------------------------------------------------------------------------------ view transform, continue
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+class CropBox(Body):
+    min: Vec3
+    max: Vec3
+
+
+class ViewTransformIn(BaseModel):
+    """input → aligned: aligned = scale · R(up) · input + translation (worker/frame.py); crop in aligned."""
+
+    up: Vec3 | MISSING = Field(default=MISSING, description="the input-frame direction that becomes +Z "
+                                                            "(default: the estimated one)")
+    scale: float = Field(default=1.0, gt=0, le=1e6)
+    translation: Vec3 | MISSING = MISSING
+    crop: CropBox | None | MISSING = MISSING
+
+
+class ViewTransform(Body):
+    up: list[float]
+    scale: float
+    translation: list[float]
+    crop: CropBox | None | MISSING = MISSING
+    source: Literal["estimated", "user"]
+    matrix: list[list[float]] = Field(description="the 4×4 similarity input → aligned, row-major")
+    key: str = Field(description="the hash the aligned exports are cached under")
+    estimate: dict[str, Any] | MISSING = Field(default=MISSING, description="how the estimated up was found")
+
+
+class ContinueCreate(BaseModel):
+    seconds: float = Field(default=60.0, ge=1, le=86_400, description="training seconds to add to where the job "
+                                                                       "ended")
+    max_gaussians: int | MISSING = Field(default=MISSING, ge=0, le=10_000_000,
+                                         description="gaussians: the new ceiling (never below the model's count)")

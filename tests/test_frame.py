@@ -143,8 +143,9 @@ def test_transform_gaussians_crops_and_rotates():
     assert np.allclose(out["scales"], -3.0 + np.log(2.0))
     assert out["sh_rows"] == keep[:100].sum()
     # +Y (the up) went to +Z: the identity rotation became the up's rotation
-    from worker.gaussians.backends import quat_to_rotmat
     import torch
+
+    from worker.gaussians.backends import quat_to_rotmat
 
     Rq = quat_to_rotmat(torch.tensor(out["quats"][:1], dtype=torch.float64))[0].numpy()
     assert np.allclose(Rq, vt.rotation, atol=1e-6)

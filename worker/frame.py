@@ -233,3 +233,39 @@ def estimated_transform(scene: Any) -> ViewTransform:
     pts = pts @ T[:3, :3].T + T[:3, 3] if len(pts) else pts
     up, info = estimate_up(c2ws, pts)
     return ViewTransform(up=_unit(up), source="estimated", estimate=info)
+
+
+# ------------------------------------------------------------------------------------------ per job
+SAVED = "view_transform.json"  # in the job folder, written atomically by PUT /jobs/{id}/transform
+ESTIMATED = "view_transform.estimated.json"  # the estimate, computed once from the job's scene/
+
+
+def job_transform(job_dir: Any) -> ViewTransform | None:
+    """The job's saved transform, else its estimated one (cached beside it); None without a scene/."""
+    from pathlib import Path
+
+    from worker.scene import Scene
+
+    d = Path(job_dir)
+    for name in (SAVED, ESTIMATED):
+        if (d / name).is_file():
+            return ViewTransform.from_json(json.loads((d / name).read_text()))
+    if not (d / "scene" / "cameras.json").is_file():
+        return None
+    vt = estimated_transform(Scene.load(d / "scene"))
+    _write_json(d / ESTIMATED, vt.to_json())
+    return vt
+
+
+def save_transform(job_dir: Any, vt: ViewTransform) -> None:
+    from pathlib import Path
+
+    _write_json(Path(job_dir) / SAVED, vt.to_json())
+
+
+def _write_json(path: Any, doc: dict[str, Any]) -> None:
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Header, Query
 from fastapi.responses import FileResponse, Response
 
 from server import schemas
 from server.deps import CurrentUser, StateDep
-from server.services import artifacts
+from server.services import artifacts, transform
 
 router = APIRouter(tags=["artifacts"], responses={429: {}})  # 429: failed-auth rate limit
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
@@ -27,8 +27,11 @@ async def list_artifacts(job_id: str, p: CurrentUser, st: StateDep) -> Response:
                        206: {"description": "Partial content", "content": {"application/octet-stream": _BINARY}},
                        401: {}, 404: {}, 416: {}})
 def get_artifact(job_id: str, name: str, p: CurrentUser, st: StateDep,
+                 frame: Literal["aligned", "original"] = "aligned",
                  range_: Annotated[str | None, Header(alias="range", include_in_schema=False)] = None) -> Response:
-    f = artifacts.artifact_file(st, p, job_id, name)
+    """splat.ply, scene.splat, scene.spz, the meshes and cameras.json in the aligned frame of the job's view
+    transform, unless frame=original."""
+    f = artifacts.artifact_file(st, p, job_id, name, frame)
     if not range_:
         return FileResponse(f.path, media_type=f.media_type, filename=f.name, headers={"Accept-Ranges": "bytes"})
     start, end = artifacts.byte_range(range_, f.size)
@@ -44,3 +47,13 @@ def render_view(job_id: str, pose: str, p: CurrentUser, st: StateDep,
                 fov: Annotated[float, Query(ge=5, le=150)] = 50.0) -> Response:
     data = artifacts.render_view(st, p, job_id, pose, w, h, fov)
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/jobs/{job_id}/transform", operation_id="getTransform", responses={401: {}, 404: {}, 409: {}})
+def get_transform(job_id: str, p: CurrentUser, st: StateDep) -> schemas.ViewTransform:
+    return transform.get_transform(st, p, job_id)
+
+
+@router.put("/jobs/{job_id}/transform", operation_id="putTransform", responses={401: {}, 404: {}, 409: {}, 422: {}})
+def put_transform(job_id: str, body: schemas.ViewTransformIn, p: CurrentUser, st: StateDep) -> schemas.ViewTransform:
+    return transform.put_transform(st, p, job_id, body)

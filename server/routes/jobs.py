@@ -53,6 +53,13 @@ def retry_job(job_id: str, p: CurrentUser, st: StateDep) -> schemas.Job:
     return jobs.retry_job(st, p, job_id)
 
 
+@router.post("/jobs/{job_id}/continue", operation_id="continueJob", status_code=201,
+             responses={**_JOB, 422: {}, 429: {}})
+def continue_job(job_id: str, body: schemas.ContinueCreate, p: CurrentUser, st: StateDep) -> schemas.Job:
+    """Train longer: a new job on the same scene resuming from this finished job's model."""
+    return jobs.continue_job(st, p, job_id, body, validate_options)
+
+
 @router.get("/jobs/{job_id}/events", operation_id="jobEvents", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}}}, 401: {}, 404: {}})
 async def job_events(job_id: str, request: Request, p: EventsViewer, st: StateDep,

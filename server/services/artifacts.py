@@ -14,6 +14,8 @@ from server.auth import Principal
 from server.problems import Problem
 from server.render import render_jpeg
 from server.services.common import ensure_job, owned_job
+from worker.frame import job_transform
+from worker.reframe import REFRAMED, reframed
 from worker.store import Artifact
 
 
@@ -33,9 +35,10 @@ class ArtifactFile:
     size: int
 
 
-def artifact_file(st: AppState, p: Principal, job_id: str, name: str) -> ArtifactFile:
+def artifact_file(st: AppState, p: Principal, job_id: str, name: str, frame: str = "aligned") -> ArtifactFile:
     """The artifact's file on disk; 404 when the job has no such artifact or its file is gone (or would lie
-    outside the job's folder)."""
+    outside the job's folder). The exports worker/reframe.py knows come in the aligned frame of the job's view
+    transform unless `frame` is "original"."""
     with st.db.session() as s:
         owned_job(s, p, job_id)
         a = s.scalars(select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name)).first()
@@ -46,6 +49,10 @@ def artifact_file(st: AppState, p: Principal, job_id: str, name: str) -> Artifac
     path = (root / a.relpath).resolve()
     if not path.is_relative_to(root) or not path.is_file():
         raise Problem(404, f"No artifact {name!r} for this job.", "NOT_FOUND")
+    if frame == "aligned" and name in REFRAMED and path == (root / "exports" / name).resolve():
+        vt = job_transform(root)
+        aligned = reframed(root, name, vt) if vt is not None else None
+        path = aligned or path
     return ArtifactFile(path, a.name, a.media_type, path.stat().st_size)
 
 

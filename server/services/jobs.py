@@ -48,9 +48,10 @@ def check_callback(st: AppState, url: str) -> None:
 
 
 def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreate,
-               validate_options: OptionsValidator) -> schemas.Job:
+               validate_options: OptionsValidator, seed: Callable[[str], None] | None = None) -> schemas.Job:
     """Queues a job on the scene: 404 for another owner's scene, 422 for an unknown preset or invalid options
-    (checked by `validate_options`), 409 for a scene without images, 429 past the owner's concurrent jobs."""
+    (checked by `validate_options`), 409 for a scene without images, 429 past the owner's concurrent jobs.
+    `seed(job_id)` fills the new job's folder before it is queued (a continued job's checkpoint)."""
     ensure_scene(st.db, p, scene_id)
     if body.preset not in PRESETS:
         raise Problem(422, f"Unknown preset {body.preset!r}; one of {', '.join(PRESETS)}.", "VALIDATION_ERROR")
@@ -73,6 +74,8 @@ def create_job(st: AppState, p: Principal, scene_id: str, body: schemas.JobCreat
         s.flush()
         jobstate.add_event(s, job.id, "state", {"state": "queued"})
         out = job_out(job)
+    if seed is not None:
+        seed(job.id)  # queued in the table, but on no queue yet: no worker can have claimed it
     queue.enqueue(st.settings.queue, job.pool, job.id)  # after the commit: a worker may claim it at once
     return out
 
@@ -183,3 +186,43 @@ async def event_stream(st: AppState, job_id: str, after: int,
             yield ": keep-alive\n\n"
             idle = 0.0
         await asyncio.sleep(0.5)
+
+
+CONTINUABLE = ("gaussians",)
+
+
+def continue_job(st: AppState, p: Principal, job_id: str, body: schemas.ContinueCreate,
+                 validate_options: OptionsValidator) -> schemas.Job:
+    """"Train longer": a new job on the same scene with the same method, preset and options, seeded with a copy
+    of this job's final checkpoint (model/ckpt.pt, which a finished job keeps) and a model/continue.json that
+    says how much longer it trains (worker/gaussians/state.py: apply_continuation). 409 unless the job
+    succeeded and kept its checkpoint; 422 for a method that cannot continue."""
+    src = ensure_job(st.db, p, job_id)
+    if src.method not in CONTINUABLE:
+        raise Problem(422, f"A {src.method} job cannot be continued.", "VALIDATION_ERROR",
+                      f"Train longer works for {', '.join(CONTINUABLE)} jobs.")
+    ckpt = st.storage.job_dir(job_id) / "model" / "ckpt.pt"
+    if src.state != "succeeded" or not ckpt.is_file():
+        raise Problem(409, f"The job is {src.state}" + ("" if ckpt.is_file() else " and has no checkpoint") + ".",
+                      "CONFLICT", "Continue a job that succeeded.")
+    options = {k: v for k, v in (src.options or {}).items()}
+    new = create_job(st, p, src.scene_id, schemas.JobCreate(method=src.method, preset=src.preset, options=options),
+                     validate_options, seed=lambda new_id: _seed_from(st, ckpt, new_id, job_id, body))
+    return new
+
+
+def _seed_from(st: AppState, ckpt: Any, new_id: str, from_job: str, body: schemas.ContinueCreate) -> None:
+    """The new job's model folder: the finished job's checkpoint (copied, so either may be deleted) and how
+    much longer to train, written before the job is queued."""
+    import os
+    import shutil
+
+    model = st.storage.job_dir(new_id) / "model"
+    model.mkdir(parents=True, exist_ok=True)
+    tmp = model / ".ckpt.pt.tmp"
+    shutil.copyfile(ckpt, tmp)
+    os.replace(tmp, model / "ckpt.pt")
+    doc = {"from_job": from_job, "seconds": body.seconds}
+    if "max_gaussians" in body.model_fields_set:
+        doc["max_gaussians"] = body.max_gaussians
+    (model / "continue.json").write_text(json.dumps(doc))

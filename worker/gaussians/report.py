@@ -43,6 +43,8 @@ def finish(tr: Trainer) -> dict[str, Any]:
         metrics["mesh"] = mesh_stats
     if tr.resumed_from is not None:
         metrics["resumed_from_step"] = tr.resumed_from
+    if getattr(tr, "continued", None):
+        metrics["continued"] = tr.continued  # from_job, from_step, from_psnr, until (worker/gaussians/state.py)
     metrics["view_fit"] = fit = view_fit(tr.view_loss, [c.name for c in tr.views.cams])
     _warn(tr, fit, ev["psnr"])
     write_json(out / "eval" / "metrics.json", metrics)

@@ -101,3 +101,30 @@ def back_off(tr: Trainer, why: str, psnr_now: float | None = None) -> None:
     d.lr_mult, d.returns = mult, returns + [record]
     d.good_t = tr.elapsed  # what was saved is now this state: the next good one is a later best
 
+
+
+CONTINUE = "continue.json"  # a job seeded from another job's final checkpoint: how much longer it trains
+
+
+def apply_continuation(tr: Trainer) -> dict[str, Any] | None:
+    """A continued job ("train longer") starts from a copy of the finished job's ckpt.pt with model/continue.json
+    beside it: {"from_job", "seconds", "max_gaussians"}. The first resume fixes the clock it trains to (`until`:
+    the finished job's elapsed + seconds) in that file, so a crash and a resume of the continued job keep it;
+    a larger `max_gaussians` raises the ceiling. Returns the record for metrics.json (None: not continued)."""
+    import json
+    import os
+
+    path = tr.out_dir / "model" / CONTINUE
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    if "until" not in doc:
+        doc.update(until=round(tr.elapsed + float(doc.get("seconds", 0.0)), 3), from_step=tr.step,
+                   from_psnr=tr.curve[-1]["psnr"] if tr.curve else None)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(doc))
+        os.replace(tmp, path)
+    tr.max_seconds = max(tr.max_seconds, float(doc["until"]))
+    if doc.get("max_gaussians"):
+        tr.budget = max(tr.budget, int(doc["max_gaussians"]))
+    return doc

@@ -23,7 +23,7 @@ from worker.gaussians.config import GaussiansConfig, make_config
 from worker.gaussians.model import Adam, init_params
 from worker.gaussians.ops import keep_rows
 from worker.gaussians.poses import PoseRefiner
-from worker.gaussians.state import GOOD, back_off, restore, snapshot
+from worker.gaussians.state import GOOD, apply_continuation, back_off, restore, snapshot
 from worker.gaussians.strategy import BudgetedGrowth
 from worker.gaussians.views import HeldOut, Views, base_factor
 from worker.native import heap_reuse
@@ -429,6 +429,7 @@ class Trainer(TrainingLoop):
         if saved is not None and saved.get("version") == 2:
             self.divergence = self.new_divergence()  # the one object restore loads into
             restore(self, saved)
+            self.continued = apply_continuation(self)
         else:
             self.fresh()
         with self.timer("load_images"):  # decoded once, before the clock starts (as 3DGS timings do)

@@ -376,6 +376,54 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/jobs/{job_id}/continue": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Train longer: a new job on the same scene that resumes from this finished job's model
+         * @description The job must have succeeded and kept its final checkpoint (gaussians and nerf). The new job has the same method, preset and options, trains `seconds` more (its step count goes on from where this one ended) and, for gaussians, may grow to `max_gaussians`. 409 when the job has not succeeded or has no checkpoint; 422 for a method that cannot continue.
+         */
+        post: operations["continueJob"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/jobs/{job_id}/transform": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        /**
+         * The job's view transform (crop, up, scale) that its exports are written in
+         * @description Until one is saved, the estimated one (`source: estimated`): the cameras' mean up refined by a ground plane, no crop, scale 1. 409 while the job has no scene yet.
+         */
+        get: operations["getTransform"];
+        /**
+         * Save the job's view transform; every export (splat.ply, scene.splat, scene.spz, meshes, cameras.json) follows it
+         * @description The originals are never rewritten: the aligned exports are made on demand from them and cached per transform. 422 (problem+json) for a zero or non-finite up, a scale outside (0, 1e6], or a crop box whose min is not below its max on every axis.
+         */
+        put: operations["putTransform"];
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/jobs/{job_id}/deliveries": {
         parameters: {
             query?: never;
@@ -492,7 +540,10 @@ export interface paths {
             };
             cookie?: never;
         };
-        /** Download one artifact (Range requests supported) */
+        /**
+         * Download one artifact (Range requests supported)
+         * @description splat.ply, scene.splat, scene.spz, mesh.glb, mesh.ply, mesh.obj and cameras.json come in the aligned frame of the job's view transform (GET /jobs/{id}/transform: cropped, +Z up, scaled) unless `frame=original` asks for the file as the job wrote it, in the input frame; other artifacts have one frame. The listing's `bytes` is the original's size.
+         */
         get: operations["getArtifact"];
         put?: never;
         post?: never;
@@ -766,6 +817,44 @@ export interface components {
             expires_at: string;
             job_id: string;
             scope: components["schemas"]["TicketScope"];
+        };
+        ContinueCreate: {
+            /**
+             * @description training seconds to add to where the job ended
+             * @default 60
+             */
+            seconds: number;
+            /** @description gaussians: the new ceiling (never below the model's count) */
+            max_gaussians?: number;
+        };
+        CropBox: {
+            min: number[];
+            max: number[];
+        };
+        /** @description input → aligned: aligned = scale · R(up) · input + translation, where R(up) is the smallest rotation taking `up` (input frame) to +Z; the crop box is in the aligned frame */
+        ViewTransformIn: {
+            /** @description the input-frame direction that becomes +Z (default: the estimated one) */
+            up?: number[];
+            /** @default 1 */
+            scale: number;
+            translation?: number[];
+            crop?: components["schemas"]["CropBox"] | null;
+        };
+        ViewTransform: {
+            up: number[];
+            scale: number;
+            translation: number[];
+            crop?: components["schemas"]["CropBox"] | null;
+            /** @enum {string} */
+            source: "estimated" | "user";
+            /** @description the 4×4 similarity input → aligned, row-major */
+            matrix: number[][];
+            /** @description the hash the aligned exports are cached under */
+            key: string;
+            /** @description how the estimated up was found */
+            estimate?: {
+                [key: string]: unknown;
+            };
         };
         Artifact: {
             name: string;
@@ -1428,6 +1517,94 @@ export interface operations {
             429: components["responses"]["Problem"];
         };
     };
+    continueJob: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ContinueCreate"];
+            };
+        };
+        responses: {
+            /** @description The new job */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Job"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            409: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    getTransform: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description The view transform */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ViewTransform"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            409: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    putTransform: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ViewTransformIn"];
+            };
+        };
+        responses: {
+            /** @description The saved transform */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ViewTransform"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            409: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
     listDeliveries: {
         parameters: {
             query?: never;
@@ -1569,7 +1746,9 @@ export interface operations {
     };
     getArtifact: {
         parameters: {
-            query?: never;
+            query?: {
+                frame?: "aligned" | "original";
+            };
             header?: never;
             path: {
                 job_id: components["parameters"]["JobId"];

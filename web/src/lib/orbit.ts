@@ -227,8 +227,9 @@ export function poseToNormalised(pose: Mat4, toInput: number[][] | number[]): Ma
 
 export interface CamerasDoc {
   cameras?: CameraEntry[];
-  frame?: string; // "input" or absent/"normalised"
+  frame?: string; // "input", "aligned" (the job's view transform: +Z up) or absent/"normalised"
   to_input?: number[][];
+  to_frame?: number[][]; // "aligned": normalised → aligned
 }
 
 /**
@@ -241,5 +242,7 @@ export function camerasInFrames(doc: CamerasDoc): { normalised: CameraEntry[] | 
   const T = doc.to_input;
   const map = (f: (m: Mat4) => Mat4) => cams.map((c) => ({ ...c, c2w: f(flattenPose(c.c2w)) }));
   if (isInput) return { input: cams, normalised: T ? map((m) => poseToNormalised(m, T)) : null };
+  // the exports the client shows are in the aligned frame too: `input` is the frame of the downloads
+  if (doc.frame === "aligned") return { input: cams, normalised: doc.to_frame ? map((m) => poseToNormalised(m, doc.to_frame!)) : null };
   return { normalised: cams, input: T ? map((m) => poseToInput(m, T)) : null };
 }

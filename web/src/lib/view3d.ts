@@ -14,6 +14,38 @@ export function webglAvailable(): boolean {
 
 export interface View3D {
   dispose(): void;
+  /** Shows the crop box (aligned frame, the files' frame) or hides it. */
+  setBox(box: { min: [number, number, number]; max: [number, number, number] } | null): void;
+}
+
+export type PickFn = (p: [number, number, number]) => void;
+
+/** A click (not a drag) on the view picks the nearest surface point under the pointer. */
+function pickOnClick(v: ReturnType<typeof setup>, onPick: PickFn | undefined): void {
+  if (!onPick) return;
+  const canvas = v.renderer.domElement;
+  let down: [number, number] | null = null;
+  canvas.addEventListener("pointerdown", (e) => { down = [e.clientX, e.clientY]; });
+  canvas.addEventListener("pointerup", (e) => {
+    if (!down || Math.hypot(e.clientX - down[0], e.clientY - down[1]) > 4) return;
+    const r = canvas.getBoundingClientRect();
+    const ndc = new THREE.Vector2(((e.clientX - r.left) / r.width) * 2 - 1, -((e.clientY - r.top) / r.height) * 2 + 1);
+    const ray = new THREE.Raycaster();
+    ray.setFromCamera(ndc, v.camera);
+    const hit = ray.intersectObjects(v.scene.children, true).find((h) => !(h.object instanceof THREE.Box3Helper));
+    if (hit) onPick([hit.point.x, hit.point.y, hit.point.z]);
+  });
+}
+
+function boxSetter(scene: THREE.Scene): View3D["setBox"] {
+  let helper: THREE.Box3Helper | null = null;
+  return (box) => {
+    if (helper) scene.remove(helper);
+    helper = null;
+    if (!box) return;
+    helper = new THREE.Box3Helper(new THREE.Box3(new THREE.Vector3(...box.min), new THREE.Vector3(...box.max)), 0xffcc00);
+    scene.add(helper);
+  };
 }
 
 function setup(container: HTMLElement, orbit: OrbitState, antialias: boolean) {
@@ -58,23 +90,26 @@ function setup(container: HTMLElement, orbit: OrbitState, antialias: boolean) {
   return { renderer, scene, camera, dispose };
 }
 
-export async function splatView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState): Promise<View3D> {
+/** scene.spz (Niantic's format keeps every SH band, so view-dependent colour survives; .splat drops it). */
+export async function splatView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState, onPick?: PickFn): Promise<View3D> {
   const { SparkRenderer, SplatMesh, SplatFileType } = await import("@sparkjsdev/spark");
   const v = setup(container, orbit, false);
   const spark = new SparkRenderer({ renderer: v.renderer });
   v.scene.add(spark);
-  const mesh = new SplatMesh({ fileBytes: new Uint8Array(bytes), fileType: SplatFileType.SPLAT, fileName: "scene.splat" });
+  const mesh = new SplatMesh({ fileBytes: new Uint8Array(bytes), fileType: SplatFileType.SPZ, fileName: "scene.spz" });
   v.scene.add(mesh);
   await mesh.initialized;
+  pickOnClick(v, onPick);
   return {
     dispose() {
       mesh.dispose();
       v.dispose();
     },
+    setBox: boxSetter(v.scene),
   };
 }
 
-export async function meshView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState): Promise<View3D> {
+export async function meshView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState, onPick?: PickFn): Promise<View3D> {
   const { GLTFLoader } = await import("three/examples/jsm/loaders/GLTFLoader.js");
   const v = setup(container, orbit, true);
   v.scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.2));
@@ -89,5 +124,6 @@ export async function meshView(container: HTMLElement, bytes: ArrayBuffer, orbit
     }
   });
   v.scene.add(gltf.scene);
-  return { dispose: v.dispose };
+  pickOnClick(v, onPick);
+  return { dispose: v.dispose, setBox: boxSetter(v.scene) };
 }

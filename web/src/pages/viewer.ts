@@ -66,7 +66,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     camNote = `cameras.json unreadable (${(err as Error).message}); default view.`;
   }
 
-  const splat = findArtifact(artifacts, "splat", ".splat");
+  const splat = findArtifact(artifacts, "splat", ".spz") ?? findArtifact(artifacts, "splat", ".splat");
   const mesh = findArtifact(artifacts, "mesh", ".glb");
   const stage = h("div", { "data-testid": "viewport" });
   const status = h("p", { class: "muted", role: "status" });
@@ -103,7 +103,9 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
   );
 
   let stream: StreamView | null = null;
-  let view3d: { dispose(): void } | null = null;
+  let view3d: import("../lib/view3d").View3D | null = null;
+  let cropBox: import("../lib/shape").CropBox | null = null;
+  let picker: ((p: [number, number, number]) => void) | undefined;
   let current: Tab | null = null;
   let token = 0;
 
@@ -142,7 +144,9 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     try {
       const bytes = await (await getRaw(artifactUrl(id, art.name))).arrayBuffer();
       if (my !== token) return;
-      const v = tab === "splat" ? await lib.splatView(box, bytes, orbitInput) : await lib.meshView(box, bytes, orbitInput);
+      const onPick = (p: [number, number, number]) => picker?.(p);
+      const v = tab === "splat" ? await lib.splatView(box, bytes, orbitInput, onPick) : await lib.meshView(box, bytes, orbitInput, onPick);
+      v.setBox(cropBox);
       if (my !== token) {
         v.dispose();
         return;
@@ -158,7 +162,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     h("button", { type: "button", role: "tab", "data-tab": t, "aria-selected": "false", disabled: !enabled, title: enabled ? label : why, onclick: () => void show(t) }, label);
   tabs.append(
     tabButton("stream", "Streamed", true, ""),
-    tabButton("splat", "Splats (Spark)", !!splat, "needs the scene.splat of a finished gaussians job"),
+    tabButton("splat", "Splats (Spark)", !!splat, "needs the scene.spz of a finished gaussians job"),
     tabButton("mesh", "Mesh", !!mesh, "needs a mesh.glb"),
   );
   tabs.addEventListener("keydown", (e) => {
@@ -169,6 +173,18 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     n?.focus();
   });
   await show("stream");
+  if ((splat || mesh) && TERMINAL.has(job.state)) {
+    // The downloads are in the aligned frame of the job's view transform: edit it here.
+    const { shapePanel } = await import("../lib/shapePanel");
+    const panel = await shapePanel(id, orbitInput.radius, {
+      showBox: (b) => { cropBox = b; view3d?.setBox(b); },
+      saved: () => { const t = current; current = null; if (t && t !== "stream") void show(t); },
+    }).catch(() => null);
+    if (panel) {
+      picker = panel.pick;
+      downloads.before(panel.element);
+    }
+  }
 
   const stopWatch = TERMINAL.has(job.state) ? () => {} : watchJob(job, { onJob: (j) => { job = j; setTitle(); } });
   return () => {
