@@ -386,6 +386,7 @@ paths:
         "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
     put:
       tags: [artifacts]
       summary: Save the job's view transform; every export (splat.ply, scene.splat, scene.spz, meshes, cameras.json) follows it

@@ -76,8 +76,10 @@ def test_gaussians_job_with_known_poses_streams_and_exports(live_server, dataset
         assert len(m.get("curve", [])) >= 1
         names = {a["name"] for a in c.get(f"/api/v1/jobs/{job['id']}/artifacts").json()["items"]}
         assert {"splat.ply", "scene.splat", "cameras.json", "metrics.json", "report.json"} <= names
-        doc = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json").content)
+        doc = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json", params={"frame": "original"}).content)
         assert doc["frame"] == "input" and len(doc["cameras"]) == N_IMAGES
+        aligned = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json").content)
+        assert aligned["frame"] == "aligned" and len(aligned["cameras"]) == N_IMAGES
         # the stream takes normalised poses: map the first camera back with inv(to_input)
         import numpy as np
 

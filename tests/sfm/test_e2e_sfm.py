@@ -46,7 +46,8 @@ def test_sfm_round_trip_over_http(live_server, datasets):
         names = {a["name"] for a in arts}
         assert {"sparse.zip", "cameras.json", "points.ply", "report.json", "sfm_report.json"} <= names
         for a in arts:
-            r = c.get(f"/api/v1/jobs/{job['id']}/artifacts/{a['name']}", headers=h)
+            # the listing's size is the original's (cameras.json downloads in the aligned frame by default)
+            r = c.get(f"/api/v1/jobs/{job['id']}/artifacts/{a['name']}", headers=h, params={"frame": "original"})
             assert r.status_code == 200 and len(r.content) == a["bytes"] > 0
         cams = json.loads(c.get(f"/api/v1/jobs/{job['id']}/artifacts/cameras.json", headers=h).content)
         assert len(cams["cameras"]) == 16
