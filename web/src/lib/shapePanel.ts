@@ -1,6 +1,6 @@
 // "Shape": the job's view transform in the viewer. Up (defaults to the estimated gravity; three picked floor
-// points set it), scale (two picked points and a typed distance), a crop box with a slider per face (drawn in
-// the 3D view), Save → PUT /jobs/{id}/transform. Picked points and the box are in the aligned frame the
+// points set it), scale (two picked points and a typed distance), a crop box whose faces drag in the 3D view
+// (a handle on each face) or move by a slider each, Save → PUT /jobs/{id}/transform. Picked points and the box are in the aligned frame the
 // downloads are in; the up is sent in the input frame.
 import { api, ok } from "../api/client";
 import type { components } from "../api/schema";
@@ -15,7 +15,7 @@ export interface ShapeHooks {
   saved(t: ViewTransform): void; // the downloads changed: reload the 3D view
 }
 
-export async function shapePanel(jobId: string, extent: number, hooks: ShapeHooks): Promise<{ element: HTMLElement; pick(p: Vec3): void }> {
+export async function shapePanel(jobId: string, extent: number, hooks: ShapeHooks): Promise<{ element: HTMLElement; pick(p: Vec3): void; setBox(b: CropBox): void }> {
   let t: ViewTransform = await ok(api.GET("/api/v1/jobs/{job_id}/transform", { params: { path: { job_id: jobId } } }));
   const status = h("p", { class: "muted", role: "status", "data-testid": "shape-status" });
   const num = (id: string, value: number, step = "any") => h("input", { type: "number", step, value: String(value), "data-testid": id, size: 7 }) as HTMLInputElement;
@@ -78,5 +78,7 @@ export async function shapePanel(jobId: string, extent: number, hooks: ShapeHook
     h("button", { type: "button", "data-testid": "save-transform", onclick: () => void save() }, "Save"),
     status);
   redraw();
-  return { element, pick };
+  // a face dragged in the 3D view moves its slider
+  const setBox = (b: CropBox) => { cropOn.checked = true; AXES.forEach((_, i) => { mins[i].value = String(b.min[i]); maxs[i].value = String(b.max[i]); }); };
+  return { element, pick, setBox };
 }

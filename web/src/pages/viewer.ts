@@ -106,6 +106,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
   let view3d: import("../lib/view3d").View3D | null = null;
   let cropBox: import("../lib/shape").CropBox | null = null;
   let picker: ((p: [number, number, number]) => void) | undefined;
+  let boxDragged: ((b: import("../lib/shape").CropBox) => void) | undefined;
   let current: Tab | null = null;
   let token = 0;
 
@@ -145,7 +146,8 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
       const bytes = await (await getRaw(artifactUrl(id, art.name))).arrayBuffer();
       if (my !== token) return;
       const onPick = (p: [number, number, number]) => picker?.(p);
-      const v = tab === "splat" ? await lib.splatView(box, bytes, orbitInput, onPick) : await lib.meshView(box, bytes, orbitInput, onPick);
+      const onDrag = (b: import("../lib/shape").CropBox) => { cropBox = b; boxDragged?.(b); };
+      const v = tab === "splat" ? await lib.splatView(box, bytes, orbitInput, onPick, onDrag) : await lib.meshView(box, bytes, orbitInput, onPick, onDrag);
       v.setBox(cropBox);
       if (my !== token) {
         v.dispose();
@@ -182,6 +184,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
     }).catch(() => null);
     if (panel) {
       picker = panel.pick;
+      boxDragged = panel.setBox;
       downloads.before(panel.element);
     }
   }
