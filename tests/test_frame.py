@@ -149,3 +149,28 @@ def test_transform_gaussians_crops_and_rotates():
 
     Rq = quat_to_rotmat(torch.tensor(out["quats"][:1], dtype=torch.float64))[0].numpy()
     assert np.allclose(Rq, vt.rotation, atol=1e-6)
+
+
+def test_input_frame_export_rotates_every_sh_band():
+    """export.to_input_frame with a rotating to_input keeps each gaussian's view-dependent colour: seen from
+    the rotated direction it is what it was (bands 1 to 3, no longer dropped)."""
+    import torch
+
+    from worker.gaussians.backends import eval_sh
+    from worker.gaussians.export import to_input_frame
+
+    rng = np.random.default_rng(5)
+    n = 20
+    g = {"means": rng.normal(size=(n, 3)).astype(np.float32), "scales": np.zeros((n, 3), np.float32),
+         "quats": np.tile([1.0, 0, 0, 0], (n, 1)).astype(np.float32), "opacities": np.zeros(n, np.float32),
+         "sh0": rng.normal(size=(n, 1, 3)).astype(np.float32), "shN": rng.normal(size=(n, 15, 3)).astype(np.float32)}
+    R = rotation_to_z(rng.normal(size=3))
+    T = np.eye(4)
+    T[:3, :3] = 1.5 * R
+    out = to_input_frame(g, T)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sh = lambda x: torch.tensor(np.concatenate([x["sh0"], x["shN"]], 1), dtype=torch.float64)  # noqa: E731
+    before = eval_sh(3, sh(g), torch.tensor(d)).numpy()
+    after = eval_sh(3, sh(out), torch.tensor(d @ R.T)).numpy()
+    assert np.abs(before - after).max() < 1e-4
