@@ -40,14 +40,66 @@ def test_march_matches_dense_reference(cap):
     o, d = _rays()
     occ = torch.rand(16, 16, 16, generator=torch.Generator().manual_seed(1)) > 0.7
     tmin, tmax = torch.full((200,), 1.0), torch.full((200,), 5.0)
-    c1, t1, r1, n1 = kernels.march_torch(o, d, tmin, tmax, occ, 1.5, 0.01, cap)
-    c2, t2, r2, n2 = ext.march(o, d, tmin, tmax, occ, 1.5, 0.01, cap)
+    c1, t1, dt1, r1, n1 = kernels.march_torch(o, d, tmin, tmax, occ, 1.5, 0.01, cap)
+    c2, t2, dt2, r2, n2 = ext.march(o, d, tmin, tmax, occ, 1.5, 0.01, cap, 0, 0.0, [])
     assert torch.equal(c1, c2) and c1.sum() > 0
     assert torch.equal(r1, r2)
     assert torch.allclose(t1, t2, atol=1e-5)
+    assert torch.all(dt2 == 0.01) and torch.equal(dt1, dt2)
     if cap < 100:
         capped = c2 == cap
         assert torch.allclose(n1[capped], n2[capped], atol=1e-5)
+
+
+@pytest.mark.parametrize("mode,cone,cap", [(1, 0.0, 10_000), (1, 1 / 64, 10_000), (0, 1 / 64, 10_000), (1, 1 / 64, 5)])
+def test_march_with_growing_steps_matches_reference(mode, cone, cap):
+    """Contracted space (steps n^2 beyond the inner cube) and cone stepping: the native kernel against the
+    step-by-step reference; steps never shrink below dt, samples go forward along each ray."""
+    g = torch.Generator().manual_seed(2)
+    o = torch.randn(150, 3, generator=g) * 0.8
+    d = torch.nn.functional.normalize(torch.randn(150, 3, generator=g), dim=1)
+    G = 16
+    occ = torch.rand(G, G, G, generator=g) > 0.5
+    scale, dt = 2.0, 0.02
+    tmin = torch.full((150,), 0.05)
+    tmax = torch.full((150,), 40.0 if mode == 1 else 3.0)
+    c1, t1, dt1, r1, n1 = kernels.march_torch(o, d, tmin, tmax, occ, scale, dt, cap, mode, cone)
+    c2, t2, dt2, r2, n2 = ext.march(o, d, tmin, tmax, occ, scale, dt, cap, mode, cone, [])
+    assert torch.equal(c1, c2) and c1.sum() > 0
+    assert torch.equal(r1, r2)
+    assert torch.allclose(t1, t2, rtol=1e-5, atol=1e-5) and torch.allclose(dt1, dt2, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(n1, n2, rtol=1e-5, atol=1e-5)
+    assert dt2.min() >= dt * (1 - 1e-6)
+    if mode == 1 and cap > 100:
+        assert dt2.max() > 10 * dt  # the far shell is sampled sparsely
+    same = r2[1:] == r2[:-1]
+    assert torch.all(t2[1:][same] > t2[:-1][same])
+
+
+def test_march_skips_with_mips_to_the_same_lattice_samples():
+    """Coarser grids only let the marcher skip larger empty cells: on the lattice, the same samples."""
+    o, d = _rays(400, seed=5)
+    g = torch.Generator().manual_seed(6)
+    occ = torch.zeros(64, 64, 64, dtype=torch.bool)
+    occ[20:40, 24:30, 10:50] = torch.rand(20, 6, 40, generator=g) > 0.5  # sparse, like a trained scene's
+    tmin, tmax = torch.full((400,), 1.0), torch.full((400,), 5.0)
+    mips = kernels.occupancy_mips(occ)
+    assert [m.shape[0] for m in mips] == [16] and mips[0].sum() < occ.numel() // 64
+    a = ext.march(o, d, tmin, tmax, occ, 1.5, 0.005, 10_000, 0, 0.0, [])
+    b = ext.march(o, d, tmin, tmax, occ, 1.5, 0.005, 10_000, 0, 0.0, mips)
+    assert a[0].sum() > 0
+    for x, y in zip(a[:4], b[:4], strict=True):
+        assert torch.equal(x, y)
+    assert torch.all(a[4] >= tmax) and torch.all(b[4] >= tmax)  # both past the end (a larger skip goes further)
+
+
+def test_weights_infer_matches_torch():
+    torch.manual_seed(2)
+    counts = torch.randint(0, 30, (200,))
+    S = int(counts.sum())
+    sigma, dts, T = torch.rand(S) * 40, torch.rand(S) * 0.02, torch.rand(200)
+    assert torch.allclose(ext.weights_infer(sigma, dts, counts, T), kernels.weights_infer_torch(sigma, dts, counts, T),
+                          atol=1e-6)
 
 
 def test_composite_forward_backward_match_torch():

@@ -46,10 +46,22 @@ class FieldConfig:
 class SamplingConfig:
     """Where the field is sampled: the occupancy grid (empty-space skipping) and the ray marching."""
 
+    scene_model: Literal["auto", "bounded", "contracted"] = option(
+        "auto", "the field's extent: a cube around the object (bounded), or all of space with the background "
+        "contracted beyond the cameras' region (contracted); auto: bounded for sets with a clean background, "
+        "contracted for real photos")
     occupancy_resolution: int = option(128, "occupancy grid cells per side (empty-space skipping)", min=16, max=256)
     occupancy_update_every: int = option(16, "steps between occupancy grid updates", min=1, max=1000)
     occupancy_samples: int = option(1 << 18, "cells sampled at an occupancy grid update", offered=False)
     steps_per_diagonal: int = option(1024, "ray-marching steps across the scene cube's diagonal", min=64, max=4096)
+    # Instant-NGP's cone stepping; beyond the contracted scene's inner cube steps also grow as n^2
+    cone_angle: float = option(-1.0, "steps grow with distance t as cone_angle * t (-1: 0 for bounded scenes, "
+                               "1/256 for contracted ones)", min=-1.0, max=0.1)
+    render_occupancy_resolution: int = option(
+        256, "cells per side of the occupancy grid baked from the trained density for rendering (0: the training "
+        "grid)", min=0, max=512)
+    render_min_transmittance: float = option(1e-2, "rendering stops a ray when its transmittance falls under this",
+                                             min=1e-6, max=0.1)
     samples_per_step: int = option(1 << 17, "target field samples per training step (the ray count adapts)",
                                    min=1024, max=1 << 22)
     max_rays_per_step: int = option(1 << 16, "most rays a training step draws", offered=False)
@@ -72,6 +84,8 @@ class DataConfig:
     random_background: bool = option(
         True, "train RGBA sets on random background colours (keeps empty space transparent)")
     train_scale: float = option(1.0, "training image scale (1: full resolution)", min=0.05, max=1.0)
+    use_masks: bool = option(True, "real captures: fit only the pixels the masks keep (an image's alpha or a "
+                             "masks/ folder)")
     max_train_images: int = option(0, "train on at most this many images, evenly spaced (0: all)", offered=False)
 
 
@@ -195,7 +209,7 @@ def config_from_dict(saved: dict[str, Any]) -> NerfConfig:
 
 
 # what a resumed run may change: how long it runs, how often it evaluates and saves, what it exports
-_BUDGET_KEYS = {"max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views",
+_BUDGET_KEYS = {"render_occupancy_resolution", "render_min_transmittance", "max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views",
                 "export_onnx", "export_mesh", "onnx_render_check", "mesh_resolution", "mesh_faces", "mesh_threshold",
                 "mesh_obj", "min_psnr", "early_stop_patience", "preset"}
 

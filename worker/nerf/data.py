@@ -22,12 +22,39 @@ def training_cameras(scene: Scene, cfg: NerfConfig) -> list[Camera]:
     return cams
 
 
-class RayData:
-    """All training pixels, flattened, plus per-image camera parameters for vectorised ray generation."""
+def load_mask(cam: Camera) -> np.ndarray | None:
+    """The view's mask at the camera's size, True = a pixel to fit: the mask file (ingest writes one from an
+    image's alpha or a masks/ folder, white = keep), else the image's own alpha; None when it has neither."""
+    import cv2
 
-    def __init__(self, cams: list[Camera], background: str | None, device: str, random_bg: bool = False):
-        imgs, transp, meta, offs = [], [], [], [0]
+    if cam.mask_path:
+        m = cv2.imread(cam.mask_path, cv2.IMREAD_GRAYSCALE)
+    else:
+        img = cv2.imread(cam.image_path, cv2.IMREAD_UNCHANGED)
+        m = img[..., 3] if img is not None and img.ndim == 3 and img.shape[2] == 4 else None
+    if m is None:
+        return None
+    if (m.shape[1], m.shape[0]) != (cam.width, cam.height):
+        m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+    return m > (127 if m.dtype == np.uint8 else 0.5 * float(np.iinfo(m.dtype).max))
+
+
+class RayData:
+    """All training pixels, flattened, plus per-image camera parameters for vectorised ray generation.
+    With masks (use_masks: real captures, whose alpha or masks/ say what to fit), the masked-out pixels are
+    never drawn: `pixels` lists the ones that are, and draws index it."""
+
+    def __init__(self, cams: list[Camera], background: str | None, device: str, random_bg: bool = False,
+                 use_masks: bool = False):
+        imgs, transp, meta, offs, keep = [], [], [], [0], []
+        self.masked_pixels = 0
         for c in cams:
+            m = load_mask(c) if use_masks else None
+            if m is not None:
+                keep.append(torch.from_numpy(np.flatnonzero(m.reshape(-1))) + offs[-1])
+                self.masked_pixels += int(m.size - m.sum())
+            elif use_masks:
+                keep.append(torch.arange(c.width * c.height) + offs[-1])
             img = load_image(c, background, (c.width, c.height))
             if random_bg:  # keep (on black, 1 - alpha) so any background can be composited per ray
                 on_black = load_image(c, "black", (c.width, c.height))
@@ -42,9 +69,13 @@ class RayData:
         self.offsets = torch.tensor(offs, dtype=torch.int64, device=device)
         self.meta = torch.tensor(meta, dtype=torch.float32, device=device)
         self.c2w = torch.tensor(np.stack([c.c2w_np for c in cams]), dtype=torch.float32, device=device)
-        self.total = offs[-1]
+        self.pixels = torch.cat(keep).to(device) if self.masked_pixels else None
+        self.total = len(self.pixels) if self.pixels is not None else offs[-1]
 
     def rays(self, idx: torch.Tensor):
+        """Origins, directions and colours of draws idx in [0, total) (pixel indices once masks map them)."""
+        if self.pixels is not None:
+            idx = self.pixels[idx]
         img = torch.searchsorted(self.offsets, idx, right=True) - 1
         local = idx - self.offsets[img]
         m = self.meta[img]
@@ -59,6 +90,8 @@ class RayData:
 
     def target(self, idx: torch.Tensor, rgb: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
         """Ground truth composited on per-ray backgrounds bg [R,3] (random_bg mode)."""
+        if self.pixels is not None:
+            idx = self.pixels[idx]
         return rgb + self.transparency[idx].float() * bg
 
 

@@ -22,7 +22,7 @@ def onnx_module(model, scene: Scene) -> OnnxField:
 
     f = copy.deepcopy(model.field).cpu().eval()
     f.use_native = False
-    return OnnxField(f, scene.to_input, model.bound).eval()
+    return OnnxField(f, scene.to_input, model.space).eval()
 
 
 def export_onnx(model, scene: Scene, path: Path, n_check: int = 100_000, render_check: bool = True,
@@ -38,9 +38,10 @@ def export_onnx(model, scene: Scene, path: Path, n_check: int = 100_000, render_
                       dynamic_axes={"positions": {0: "N"}, "directions": {0: "N"}, "density": {0: "N"},
                                     "rgb": {0: "N"}})
     export_s = time.perf_counter() - t0
-    # parity on random points of the scene cube, mapped to the input frame
+    # parity on random points of the field's cube (contracted: all of space, the far shell included), mapped to
+    # the input frame
     g = torch.Generator().manual_seed(seed)
-    xn = (torch.rand(n_check, 3, generator=g) * 2 - 1) * model.bound
+    xn = model.space.from_unit(torch.rand(n_check, 3, generator=g).clamp(0.0, 0.999))
     T = torch.tensor(np.asarray(scene.to_input), dtype=torch.float32)
     pos = xn @ T[:3, :3].T + T[:3, 3]
     dirs = torch.nn.functional.normalize(torch.randn(n_check, 3, generator=g), dim=1)
@@ -80,21 +81,22 @@ def _render_check(model, scene: Scene, sess) -> dict[str, Any]:
     s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
     A = torch.tensor(T[:3, :3], dtype=torch.float32)
     t = torch.tensor(T[:3, 3], dtype=torch.float32)
-    bound = model.bound
+    space = model.space
 
     def ort_field(x01, dirs):
-        xn = x01 * (2 * bound) - bound
+        xn = space.from_unit(x01)
         pos = (xn @ A.T + t).numpy()
         dd = (dirs @ (A / s).T).numpy()
         dens, rgb = sess.run(["density", "rgb"], {"positions": pos, "directions": dd})
         return torch.from_numpy(dens) * s, torch.from_numpy(rgb)  # input units -> normalised
 
+    grid, args = model.render_grid(), model._infer_args()
     t0 = time.perf_counter()
-    a = render_image(ort_field, cam, model.grid, model.dt, model.bg)
+    a = render_image(ort_field, cam, grid, model.dt, model.bg, **args)
     t_ort = time.perf_counter() - t0
     field = model.field
     with torch.no_grad():  # the torch graph with the same sampler (no colour skipping)
-        b = render_image(lambda x, d: field(x, d), cam, model.grid, model.dt, model.bg)
+        b = render_image(lambda x, d: field(x, d), cam, grid, model.dt, model.bg, **args)
     gt = torch.from_numpy(load_image(cam, scene.background, (cam.width, cam.height)))
     pa, pb = psnr(torch.from_numpy(a), gt), psnr(torch.from_numpy(b), gt)
     return {"render_view": cam.name, "render_psnr_ort": pa, "render_psnr_torch": pb,
@@ -102,38 +104,50 @@ def _render_check(model, scene: Scene, sess) -> dict[str, Any]:
 
 
 def export_mesh(model, scene: Scene, exports: Path, cfg: ExportConfig) -> dict[str, Any]:
-    """Marching cubes over the occupied part of the cube, coloured by the field, decimated to mesh_faces."""
+    """Marching cubes over the occupied part of the field's linear cube (a contracted field: the cameras'
+    region, not the background shell), coloured by the field, decimated to mesh_faces."""
     from worker.mesh import extract_mesh, save_mesh
 
-    bound = model.bound
-    field = model.field
+    space, field = model.space, model.field
 
     def dens(p: np.ndarray) -> np.ndarray:
-        x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)
+        x01 = space.to_unit(torch.from_numpy(p.astype(np.float32))).to(model.device)
         with torch.no_grad():
             return field.density_only(x01).cpu().numpy()
 
     def col(p: np.ndarray, d: np.ndarray) -> np.ndarray:
-        x01 = torch.from_numpy(((p + bound) / (2 * bound)).astype(np.float32)).clamp(0, 1).to(model.device)
+        x01 = space.to_unit(torch.from_numpy(p.astype(np.float32))).to(model.device)
         dt = torch.nn.functional.normalize(torch.from_numpy(d.astype(np.float32)), dim=1).to(model.device)
         with torch.no_grad():
             return field(x01, dt)[1].cpu().numpy()
 
-    # the occupied part of the cube bounds the mesh grid
-    occ = model.grid.occ
-    G = occ.shape[0]
-    nz = torch.nonzero(occ)
-    if len(nz):
-        lo = (nz.min(0).values.float() / G * 2 - 1) * bound
-        hi = ((nz.max(0).values.float() + 1) / G * 2 - 1) * bound
-    else:
-        lo, hi = torch.full((3,), -bound), torch.full((3,), bound)
+    lo, hi = mesh_box(model.grid.occ, space)
     mesh, stats = extract_mesh(dens, lo.tolist(), hi.tolist(), cfg.mesh_resolution, cfg.mesh_threshold, col,
                                to_output=np.asarray(scene.to_input), max_faces=cfg.mesh_faces)
     formats = ["glb", "ply"] + (["obj"] if cfg.mesh_obj else [])
     if len(mesh.faces):
         stats["files"] = save_mesh(mesh, exports, formats)
     return stats
+
+
+def mesh_box(occ: torch.Tensor, space) -> tuple[torch.Tensor, torch.Tensor]:
+    """The box (scene frame) of the occupied cells in the linear part of grid space: the whole cube when
+    bounded, the inner cube |u| <= 1/2 (the cameras' region) when contracted."""
+    G = occ.shape[0]
+    lin = 1.0 if space.kind == "bounded" else 0.5
+    occ = occ.clone()
+    if lin < 1.0:
+        a, b = int(round(G * (1 - lin) / 2)), int(round(G * (1 + lin) / 2))
+        inner = torch.zeros_like(occ)
+        inner[a:b, a:b, a:b] = True
+        occ &= inner
+    nz = torch.nonzero(occ)
+    if len(nz):
+        lo = (nz.min(0).values.float() / G * 2 - 1) * space.scale
+        hi = ((nz.max(0).values.float() + 1) / G * 2 - 1) * space.scale
+    else:
+        lo, hi = torch.full((3,), -lin * space.scale), torch.full((3,), lin * space.scale)
+    return lo, hi
 
 
 def write_exports(model, scene: Scene, exports: Path, cfg: ExportConfig, ctx: StageContext) -> dict[str, Any]:

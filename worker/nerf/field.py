@@ -104,19 +104,22 @@ class NerfField(nn.Module):
         return sigma, rgb
 
     @torch.no_grad()
-    def infer(self, x01: torch.Tensor, dirs: torch.Tensor, dt: float, bg: torch.Tensor | None = None,
-              min_alpha: float = 1e-4) -> tuple[torch.Tensor, torch.Tensor]:
-        """Inference: density everywhere, colour only where a sample's alpha is at least min_alpha (the
-        rest get the background colour; their weight is below min_alpha each)."""
-        if not self._native(x01):
-            return self(x01, dirs)
+    def infer_density(self, x01: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference: (density, the encoding) of each point; the renderer then evaluates colour with
+        infer_color only where a sample's weight counts."""
         enc = self.encode(x01)
-        sigma = kernels.mlp_density_native(enc, self.sigma_net[0].weight, self.sigma_net[2].weight)
-        keep = torch.nonzero(sigma * dt >= min_alpha).squeeze(1)
-        rgb = (bg if bg is not None else torch.zeros(3)).to(x01).expand(x01.shape[0], 3).clone()
-        if keep.numel():
-            rgb[keep] = kernels.mlp_native(enc[keep].contiguous(), dirs[keep].contiguous(), self.weights())[1]
-        return sigma, rgb
+        if self._native(x01):
+            return kernels.mlp_density_native(enc, self.sigma_net[0].weight, self.sigma_net[2].weight), enc
+        h = self.sigma_net(enc)
+        return torch.exp(h[:, 0].clamp(-15.0, 15.0)), enc
+
+    @torch.no_grad()
+    def infer_color(self, enc: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Colour from infer_density's encoding."""
+        if self._native(enc):
+            return kernels.mlp_native(enc.contiguous(), dirs.contiguous(), self.weights())[1]
+        h = self.sigma_net(enc)
+        return torch.sigmoid(self.color_net(torch.cat([h, sh_encode(dirs)], 1)))
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -125,11 +128,12 @@ class NerfField(nn.Module):
 class OnnxField(nn.Module):
     """The exported graph: positions/directions in the INPUT frame -> density (per input unit) and rgb.
 
-    Undoes the internal normalisation: p_norm = s R p + t, d_norm = R d / |R d|, density_in = s * sigma.
-    Points outside the scene cube get density 0.
+    Undoes the internal normalisation: p_norm = s R p + t, d_norm = R d / |R d|, density_in = s * sigma; then
+    the field's space (worker/nerf/space.py): a bounded field gives density 0 outside its cube, a contracted
+    one contracts the point in the graph and is defined everywhere.
     """
 
-    def __init__(self, field: NerfField, to_input: np.ndarray, bound: float):
+    def __init__(self, field: NerfField, to_input: np.ndarray, space):
         super().__init__()
         self.field = field
         to_norm = np.linalg.inv(np.asarray(to_input, dtype=np.float64))
@@ -139,15 +143,14 @@ class OnnxField(nn.Module):
         self.register_buffer("t", torch.tensor(to_norm[:3, 3], dtype=torch.float32))
         self.register_buffer("Rt", torch.tensor((A / s).T, dtype=torch.float32))
         self.scale = s
-        self.bound = float(bound)
+        self.space = space
 
     def forward(self, positions: torch.Tensor, directions: torch.Tensor):
         p = positions @ self.A + self.t
         d = directions @ self.Rt
         d = d / torch.sqrt((d * d).sum(1, keepdim=True) + 1e-20)
-        x01 = (p + self.bound) / (2.0 * self.bound)
-        inside = ((x01 >= 0.0) & (x01 <= 1.0)).all(1)
-        x01 = x01.clamp(0.0, 1.0)
-        sigma, rgb = self.field(x01, d)
-        density = torch.where(inside, sigma * self.scale, torch.zeros_like(sigma))
+        sigma, rgb = self.field(self.space.to_unit(p), d)
+        if self.space.kind == "contracted":
+            return sigma * self.scale, rgb
+        density = torch.where(self.space.inside(p), sigma * self.scale, torch.zeros_like(sigma))
         return density, rgb

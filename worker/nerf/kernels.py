@@ -119,9 +119,17 @@ def hash_encode_native(x: torch.Tensor, table: torch.Tensor, offsets_t: torch.Te
 
 
 # ----------------------------------------------------------------------------------------- marching
-def march_torch(rays_o, rays_d, t_min, t_max, occ, bound: float, dt: float, max_per_ray: int):
-    """Reference marcher: every lattice point t_min + k*dt below t_max whose cell is occupied, up to
-    max_per_ray per ray. Returns (counts, t, ray_index, t_next) like the native kernel."""
+def march_torch(rays_o, rays_d, t_min, t_max, occ, scale: float, dt: float, max_per_ray: int, mode: int = 0,
+                cone: float = 0.0):
+    """Reference marcher. Returns (counts, t, dt per sample, ray_index, t_next) like the native kernel."""
+    if mode == 0 and cone <= 0:
+        counts, ts, ray_idx, t_next = _march_lattice_torch(rays_o, rays_d, t_min, t_max, occ, scale, dt, max_per_ray)
+        return counts, ts, torch.full_like(ts, dt), ray_idx, t_next
+    return _march_steps_torch(rays_o, rays_d, t_min, t_max, occ, scale, dt, max_per_ray, mode, cone)
+
+
+def _march_lattice_torch(rays_o, rays_d, t_min, t_max, occ, bound: float, dt: float, max_per_ray: int):
+    """Every lattice point t_min + k*dt below t_max whose cell is occupied, up to max_per_ray per ray."""
     R, G = rays_o.shape[0], occ.shape[0]
     span = (t_max - t_min).clamp(min=0)
     kmax = int(torch.ceil(span.max() / dt).item()) + 1 if R else 0
@@ -146,12 +154,66 @@ def march_torch(rays_o, rays_d, t_min, t_max, occ, bound: float, dt: float, max_
     return counts, ts, ray_idx, t_next
 
 
-def march(rays_o, rays_d, t_min, t_max, occ, bound: float, dt: float, max_per_ray: int):
+def _march_steps_torch(rays_o, rays_d, t_min, t_max, occ, scale, dt, max_per_ray, mode, cone):
+    """Variable steps (contraction, cone stepping): all rays step together, one sample or skip per round."""
+    R, G = rays_o.shape[0], occ.shape[0]
+    o, d = rays_o.double(), rays_d.double()
+    t, t1 = t_min.double().clone(), t_max.double()
+    cell = 2.0 / G
+    n = torch.zeros(R, dtype=torch.int64, device=o.device)
+    out_t, out_dt, out_r = [], [], []
+    inv = 1.0 / torch.where(d.abs() > 1e-12, d, torch.where(d >= 0, 1e-12, -1e-12).double())
+    occ_flat = occ.reshape(-1).bool()
+    while True:
+        act = (t < t1) & (n < max_per_ray)
+        if not act.any():
+            break
+        x = o + t[:, None] * d
+        u = x / scale
+        nrm = torch.ones(R, dtype=torch.float64, device=o.device)
+        if mode == 1:
+            nrm = x.abs().amax(1) / (scale / 2)
+            f = torch.where(nrm > 1, (2 - 1 / nrm) / nrm, torch.ones_like(nrm))
+            u = u * f[:, None]
+        c = torch.floor((u + 1) / cell).long().clamp(0, G - 1)
+        hit = occ_flat[(c[:, 0] * G + c[:, 1]) * G + c[:, 2]] & act
+        step = torch.maximum(dt * nrm.clamp(min=1) ** 2, cone * t)
+        b = scale * (-1 + (c + (d > 0).long()) * cell)
+        te = ((b - o) * inv).amin(1)
+        skip = act & ~hit & (nrm <= 1)
+        hi = torch.nonzero(hit).squeeze(1)
+        out_r.append(hi * (max_per_ray + 1) + n[hi])
+        out_t.append(t[hi])
+        out_dt.append(step[hi])
+        n += hit.long()
+        t = torch.where(hit | (act & ~hit & (nrm > 1)), t + step, t)
+        t = torch.where(skip, torch.maximum(te, t) + 1e-3 * dt, t)
+    key = torch.cat(out_r) if out_r else torch.zeros(0, dtype=torch.int64, device=o.device)
+    order = torch.argsort(key)
+    ts = torch.cat(out_t)[order].float() if out_t else torch.zeros(0, device=o.device)
+    dts = torch.cat(out_dt)[order].float() if out_dt else torch.zeros(0, device=o.device)
+    return n, ts, dts, key[order] // (max_per_ray + 1), t.float()
+
+
+def march(rays_o, rays_d, t_min, t_max, occ, scale: float, dt: float, max_per_ray: int, mode: int = 0,
+          cone: float = 0.0, mips: list[torch.Tensor] | None = None):
+    """(counts, t, dt per sample, ray index, t_next): the native kernel on CPU, else the torch reference.
+    mips (coarser grids of occ, coarsest last) only speed the native kernel's skipping: same samples."""
     ext = native() if rays_o.device.type == "cpu" else None
     if ext is None:
-        return march_torch(rays_o, rays_d, t_min, t_max, occ, bound, dt, max_per_ray)
+        return march_torch(rays_o, rays_d, t_min, t_max, occ, scale, dt, max_per_ray, mode, cone)
     return ext.march(rays_o.contiguous(), rays_d.contiguous(), t_min.contiguous(), t_max.contiguous(),
-                     occ.contiguous(), float(bound), float(dt), int(max_per_ray))
+                     occ.contiguous(), float(scale), float(dt), int(max_per_ray), int(mode), float(cone),
+                     list(mips or []))
+
+
+def occupancy_mips(occ: torch.Tensor, factor: int = 4, smallest: int = 8) -> list[torch.Tensor]:
+    """Coarser grids of occ (a cell occupied where any finer one is), each `factor` times coarser."""
+    out, g = [], occ
+    while g.shape[0] % factor == 0 and g.shape[0] // factor >= smallest:
+        g = torch.nn.functional.max_pool3d(g[None, None].float(), factor)[0, 0] > 0
+        out.append(g.contiguous())
+    return out
 
 
 # ----------------------------------------------------------------------------------------- compositing
@@ -204,6 +266,24 @@ def composite_infer_torch(sigma, rgb, dts, counts, T, color, t_thresh: float = 1
     c, o = composite_torch(sigma, rgb, dts, counts)
     color += T[:, None] * c
     T *= 1.0 - o
+
+
+def weights_infer_torch(sigma, dts, counts, T) -> torch.Tensor:
+    """Reference: each sample's weight T_i alpha_i, starting from each ray's carried T."""
+    R = counts.shape[0]
+    ray_idx = torch.repeat_interleave(torch.arange(R, device=sigma.device), counts)
+    sd = (sigma * dts).double()
+    cs = torch.cumsum(sd, 0)
+    starts = torch.cumsum(counts, 0) - counts
+    base = torch.cat([torch.zeros(1, dtype=cs.dtype, device=cs.device), cs])[starts]
+    excl = cs - sd - base[ray_idx]
+    return (T[ray_idx].double() * torch.exp(-excl)).float() * (1.0 - torch.exp(-sigma * dts))
+
+
+def weights_infer(sigma, dts, counts, T) -> torch.Tensor:
+    if sigma.device.type == "cpu" and native() is not None:
+        return native().weights_infer(sigma.contiguous(), dts.contiguous(), counts, T.contiguous())
+    return weights_infer_torch(sigma, dts, counts, T)
 
 
 def composite_infer(sigma, rgb, dts, counts, T, color, t_thresh: float = 1e-4) -> None:

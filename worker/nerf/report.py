@@ -40,7 +40,7 @@ def final_evaluation(model: Model, scene: Scene, out_dir: Path, cfg: NerfConfig,
 def metrics_document(cfg: NerfConfig, model: Model, state: dict[str, Any], ev: dict[str, Any], *, stopped: str,
                      weights: Path, run: dict[str, Any]) -> dict[str, Any]:
     """eval/metrics.json's figures before the exports: quality, cost, the curve, the model's size and config.
-    run: device, threads, val_views, resumed_from (None: a fresh run)."""
+    run: device, threads, val_views, masked_pixels, resumed_from (None: a fresh run)."""
     train_seconds = state["train_time"]
     field = model.field
     metrics: dict[str, Any] = {
@@ -52,6 +52,8 @@ def metrics_document(cfg: NerfConfig, model: Model, state: dict[str, Any], ev: d
         "samples_per_second": state["samples"] / max(1e-9, train_seconds), "train_samples": state["samples"],
         "peak_rss_bytes": peak_rss_bytes(), "model_bytes": weights.stat().st_size, "n_params": field.n_params(),
         "curve": state["curve"], "val_views": run["val_views"], "device": run["device"], "threads": run["threads"],
+        "scene_model": model.space.kind, "contraction_radius": model.space.radius,
+        "masked_pixels": run.get("masked_pixels", 0),
         "native_kernels": kernels.native() is not None,
         "hash_levels": cfg.field.n_levels, "hash_table_log2": cfg.field.log2_hashmap_size,
         "max_resolution": model.max_res, "occupancy_resolution": cfg.sampling.occupancy_resolution,

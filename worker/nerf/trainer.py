@@ -17,7 +17,7 @@ from worker.errors import Canceled, PipelineError, Warning_
 from worker.nerf import export, kernels
 from worker.nerf.config import NerfConfig, config_from_dict, resume_key
 from worker.nerf.data import HeldOut, RayData, eval_subset, training_cameras
-from worker.nerf.model import CKPT, Model, finest_resolution, fixed_background, save_checkpoint, scene_bound
+from worker.nerf.model import CKPT, Model, finest_resolution, fixed_background, save_checkpoint, scene_space
 from worker.nerf.render import render_rays_train
 from worker.nerf.report import curve_point, final_evaluation, metrics_document, warn_low_quality
 from worker.scene import Scene, hold_out_validation
@@ -124,7 +124,7 @@ class NerfTraining(TrainingLoop):
             # random backgrounds force empty space to be transparent (no white "fog" in front of white)
             bg = torch.rand(n_rays, 3, generator=gen).to(model.device)
             gt = data.target(idx, gt, bg)
-        pred, _, n_s = render_rays_train(model.field, o, d, model.grid, model.dt, bg, jitter)
+        pred, _, n_s = render_rays_train(model.field, o, d, model.grid, model.dt, bg, jitter, cone=model.cone)
         loss = torch.mean((pred - gt) ** 2)
         if n_s:
             self.opt.zero_grad(set_to_none=True)
@@ -182,9 +182,14 @@ def train(scene: Scene, out_dir: Path, cfg: NerfConfig, ctx: StageContext) -> di
     cams = training_cameras(scene, cfg)
     if not cams:
         raise PipelineError("TOO_FEW_IMAGES", "no training cameras in the scene")
-    data = RayData(cams, scene.background, device, bool(cfg.data.random_background and scene.background is not None))
-    bound = scene_bound(scene)
-    model = Model(cfg, bound, finest_resolution(cfg, scene, bound), device, fixed_background(scene))
+    # a fixed background (synthetic RGBA sets) uses the alpha to fit transparency; real captures honour masks
+    data = RayData(cams, scene.background, device, bool(cfg.data.random_background and scene.background is not None),
+                   use_masks=cfg.data.use_masks and scene.background is None)
+    if data.total == 0:
+        raise PipelineError("TOO_FEW_IMAGES", "the masks leave no pixel to train on",
+                            hint="masks are white where the object is; check that they are not inverted")
+    space = scene_space(scene, cfg.sampling.scene_model)
+    model = Model(cfg, space, finest_resolution(cfg, scene, space.scale), device, fixed_background(scene))
     loop = NerfTraining(cfg, ctx, model, data, eval_subset(scene, cfg), out_dir / "model" / CKPT)
     if ctx.resume:
         loop.resume()
@@ -195,7 +200,8 @@ def train(scene: Scene, out_dir: Path, cfg: NerfConfig, ctx: StageContext) -> di
         loop.checkpoint()
         raise
     loop.checkpoint()
-    return _finish(loop, scene, out_dir, stopped, {"device": device, "threads": threads, "val_views": val_views})
+    return _finish(loop, scene, out_dir, stopped, {"device": device, "threads": threads, "val_views": val_views,
+                                         "masked_pixels": data.masked_pixels, "scene_model": space.kind})
 
 
 def _finish(loop: NerfTraining, scene: Scene, out_dir: Path, stopped: str, run: dict[str, Any]) -> dict[str, Any]:

@@ -182,28 +182,52 @@ torch::Tensor hash_encode_bwd(torch::Tensor x, torch::Tensor grad_out, int64_t t
   return grad;
 }
 
-// Ray marching through an occupancy grid over the cube [-bound, bound]^3. Samples lie on the lattice
-// t_min + k*dt (k integer); empty cells are skipped to the first lattice point past the cell's exit.
-// Returns counts [R] int64, t of samples [S] float, ray index per sample [S] int64, t_next [R] float
-// (the lattice point where marching stopped: max_per_ray reached or past t_max).
+// Ray marching through an occupancy grid over grid space u in [-1, 1]^3. mode 0 (bounded): u = x / scale, the
+// cube [-scale, scale]^3. mode 1 (contracted, R = scale / 2): y = x / R, n = |y|_inf, u = y / 2 inside the
+// unit cube, (2 - 1/n) y / (2n) beyond it (the L-inf form of mip-NeRF 360's contraction).
+// Steps: dt inside (the lattice t_min + k*dt when mode 0 and cone 0, so empty cells skip to the first lattice
+// point past the cell's exit), otherwise max(dt * max(1, n^2), cone * t): a constant step in contracted
+// space beyond the unit cube (samples linear in disparity) and cone stepping.
+// mips: coarser grids (any cell occupied where one of its finer cells is, coarsest last), so where the map is
+// linear one check skips the largest empty cell around the point.
+// Returns counts [R] int64, t [S] float, dt of each sample [S] float, ray index [S] int64, t_next [R] float
+// (where marching stopped: max_per_ray reached or past t_max).
 std::vector<torch::Tensor> march(torch::Tensor rays_o, torch::Tensor rays_d, torch::Tensor t_min,
-                                 torch::Tensor t_max, torch::Tensor occ, double bound, double dt,
-                                 int64_t max_per_ray) {
+                                 torch::Tensor t_max, torch::Tensor occ, double scale, double dt,
+                                 int64_t max_per_ray, int64_t mode, double cone,
+                                 std::vector<torch::Tensor> mips) {
   TORCH_CHECK(rays_o.is_contiguous() && rays_d.is_contiguous() && occ.is_contiguous(), "contiguous");
   TORCH_CHECK(occ.scalar_type() == torch::kBool || occ.scalar_type() == torch::kUInt8, "occ bool/uint8");
-  const int64_t R = rays_o.size(0), G = occ.size(0);
+  const int64_t R = rays_o.size(0);
   const float* po = rays_o.data_ptr<float>();
   const float* pd = rays_d.data_ptr<float>();
   const float* p0 = t_min.data_ptr<float>();
   const float* p1 = t_max.data_ptr<float>();
-  const uint8_t* og = (const uint8_t*)occ.data_ptr();
+  // level 0 the grid itself, then the mips
+  std::vector<const uint8_t*> lv_occ{(const uint8_t*)occ.data_ptr()};
+  std::vector<int64_t> lv_G{occ.size(0)};
+  for (auto& m : mips) {
+    TORCH_CHECK(m.is_contiguous() && m.size(0) > 0 && occ.size(0) % m.size(0) == 0, "mips divide the grid");
+    lv_occ.push_back((const uint8_t*)m.data_ptr());
+    lv_G.push_back(m.size(0));
+  }
+  const int L = (int)lv_occ.size();
+  const int64_t G = lv_G[0];
   auto counts = torch::zeros({R}, torch::dtype(torch::kInt64));
   auto t_next = torch::empty({R}, rays_o.options());
   int64_t* pc = counts.data_ptr<int64_t>();
   float* pn = t_next.data_ptr<float>();
-  const double cell = 2.0 * bound / (double)G;
+  const double rad = scale / 2.0;
+  const bool lattice = mode == 0 && cone <= 0.0;
+  auto cell_of = [](double u, int64_t g) {
+    return std::min<int64_t>(std::max<int64_t>((int64_t)std::floor((u + 1.0) * 0.5 * (double)g), 0), g - 1);
+  };
 
-  auto run = [&](int64_t r, float* out_t, int64_t* out_ray) -> int64_t {
+  struct Out {
+    std::vector<float> t, dt;
+    std::vector<int64_t> ray;
+  };
+  auto run = [&](int64_t r, Out& out) {
     const double ox = po[3 * r], oy = po[3 * r + 1], oz = po[3 * r + 2];
     const double dx = pd[3 * r], dy = pd[3 * r + 1], dz = pd[3 * r + 2];
     const double t0 = p0[r], t1 = p1[r];
@@ -214,49 +238,94 @@ std::vector<torch::Tensor> march(torch::Tensor rays_o, torch::Tensor rays_d, tor
     double t = t0;
     while (t < t1 && n < max_per_ray) {
       const double x = ox + t * dx, y = oy + t * dy, z = oz + t * dz;
-      int64_t cx = (int64_t)std::floor((x + bound) / cell);
-      int64_t cy = (int64_t)std::floor((y + bound) / cell);
-      int64_t cz = (int64_t)std::floor((z + bound) / cell);
-      cx = std::min<int64_t>(std::max<int64_t>(cx, 0), G - 1);
-      cy = std::min<int64_t>(std::max<int64_t>(cy, 0), G - 1);
-      cz = std::min<int64_t>(std::max<int64_t>(cz, 0), G - 1);
-      if (og[(cx * G + cy) * G + cz]) {
-        if (out_t) {
-          out_t[n] = (float)t;
-          out_ray[n] = r;
+      double u = x / scale, v = y / scale, w = z / scale, nrm = 1.0;
+      if (mode == 1) {
+        nrm = std::max(std::max(std::fabs(x), std::fabs(y)), std::fabs(z)) / rad;
+        if (nrm > 1.0) {
+          const double f = (2.0 - 1.0 / nrm) / nrm;
+          u *= f, v *= f, w *= f;
         }
-        ++n;
-        ++k;
-      } else {
-        const double bx = -bound + (cx + (dx > 0 ? 1 : 0)) * cell;
-        const double by = -bound + (cy + (dy > 0 ? 1 : 0)) * cell;
-        const double bz = -bound + (cz + (dz > 0 ? 1 : 0)) * cell;
-        const double te = std::min(std::min((bx - ox) * ix, (by - oy) * iy), (bz - oz) * iz);
-        int64_t skip = (int64_t)std::ceil((te - t) / dt);
-        k += std::max<int64_t>(skip, 1);
       }
-      t = t0 + (double)k * dt;
+      const double step = lattice ? dt : std::max(dt * std::max(1.0, nrm * nrm), cone * t);
+      // the coarsest empty level at this point (-1: occupied at the finest)
+      int lvl = -1;
+      int64_t cx = 0, cy = 0, cz = 0;
+      for (int l = (nrm <= 1.0 ? L - 1 : 0); l >= 0; --l) {
+        const int64_t g = lv_G[l];
+        cx = cell_of(u, g), cy = cell_of(v, g), cz = cell_of(w, g);
+        if (!lv_occ[l][(cx * g + cy) * g + cz]) {
+          lvl = l;
+          break;
+        }
+      }
+      if (lvl < 0) {
+        out.t.push_back((float)t);
+        out.dt.push_back((float)step);
+        out.ray.push_back(r);
+        ++n;
+        if (lattice) ++k; else t += step;
+      } else if (nrm <= 1.0) {  // a linear cell: skip to its exit
+        const double cell = 2.0 / (double)lv_G[lvl];
+        const double bx = scale * (-1.0 + (cx + (dx > 0 ? 1 : 0)) * cell);
+        const double by = scale * (-1.0 + (cy + (dy > 0 ? 1 : 0)) * cell);
+        const double bz = scale * (-1.0 + (cz + (dz > 0 ? 1 : 0)) * cell);
+        const double te = std::min(std::min((bx - ox) * ix, (by - oy) * iy), (bz - oz) * iz);
+        if (lattice) k += std::max<int64_t>((int64_t)std::ceil((te - t) / dt), 1);
+        else t = std::max(te, t) + 1e-3 * dt;
+      } else {
+        t += step;
+      }
+      if (lattice) t = t0 + (double)k * dt;
     }
-    if (!out_t) pn[r] = (float)t;
-    return n;
+    pn[r] = (float)t;
+    pc[r] = n;
   };
 
-#pragma omp parallel for schedule(dynamic, 256)
-  for (int64_t r = 0; r < R; ++r) pc[r] = run(r, nullptr, nullptr);
-  auto offs = torch::cumsum(counts, 0);
-  const int64_t S = R ? offs[R - 1].item<int64_t>() : 0;
+  // one pass: chunks of rays append to their own buffers, then one copy into the packed outputs
+  const int64_t CH = 512, nch = (R + CH - 1) / CH;
+  std::vector<Out> outs(nch);
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int64_t c = 0; c < nch; ++c)
+    for (int64_t r = c * CH, e = std::min(R, (c + 1) * CH); r < e; ++r) run(r, outs[c]);
+  std::vector<int64_t> start(nch + 1, 0);
+  for (int64_t c = 0; c < nch; ++c) start[c + 1] = start[c] + (int64_t)outs[c].t.size();
+  const int64_t S = start[nch];
   auto ts = torch::empty({S}, rays_o.options());
+  auto dts = torch::empty({S}, rays_o.options());
   auto ray_idx = torch::empty({S}, torch::dtype(torch::kInt64));
-  const int64_t* pof = offs.data_ptr<int64_t>();
   float* pt = ts.data_ptr<float>();
+  float* pdt = dts.data_ptr<float>();
   int64_t* pr = ray_idx.data_ptr<int64_t>();
+#pragma omp parallel for schedule(static)
+  for (int64_t c = 0; c < nch; ++c) {
+    const size_t m = outs[c].t.size();
+    if (!m) continue;
+    std::memcpy(pt + start[c], outs[c].t.data(), m * sizeof(float));
+    std::memcpy(pdt + start[c], outs[c].dt.data(), m * sizeof(float));
+    std::memcpy(pr + start[c], outs[c].ray.data(), m * sizeof(int64_t));
+  }
+  return {counts, ts, dts, ray_idx, t_next};
+}
+
+// Sample weights T_i * alpha_i of packed samples given each ray's carried transmittance T [R] (not updated):
+// inference evaluates colour only where a weight is worth it.
+torch::Tensor weights_infer(torch::Tensor sigma, torch::Tensor dts, torch::Tensor counts, torch::Tensor T) {
+  const int64_t R = counts.size(0), S = sigma.size(0);
+  auto offs = torch::cumsum(counts, 0) - counts;
+  auto w = torch::empty({S}, sigma.options());
+  const float *ps = sigma.data_ptr<float>(), *pd = dts.data_ptr<float>(), *pT = T.data_ptr<float>();
+  const int64_t *pn = counts.data_ptr<int64_t>(), *po = offs.data_ptr<int64_t>();
+  float* pw = w.data_ptr<float>();
 #pragma omp parallel for schedule(dynamic, 256)
   for (int64_t r = 0; r < R; ++r) {
-    if (pc[r] == 0) continue;
-    const int64_t start = pof[r] - pc[r];
-    run(r, pt + start, pr + start);
+    float Tr = pT[r];
+    for (int64_t i = po[r], e = po[r] + pn[r]; i < e; ++i) {
+      const float a = 1.f - std::exp(-ps[i] * pd[i]);
+      pw[i] = Tr * a;
+      Tr *= 1.f - a;
+    }
   }
-  return {counts, ts, ray_idx, t_next};
+  return w;
 }
 
 // Volume compositing of packed samples (rays given by counts). sigma [S], rgb [S,3], dts [S].
@@ -763,6 +832,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("composite_fwd", &composite_fwd);
   m.def("composite_bwd", &composite_bwd);
   m.def("composite_infer", &composite_infer);
+  m.def("weights_infer", &weights_infer);
   m.def("mlp_fwd", &mlp_fwd);
   m.def("mlp_bwd", &mlp_bwd);
   m.def("mlp_density", &mlp_density);
