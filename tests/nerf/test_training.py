@@ -17,7 +17,8 @@ LEGO = "nerf_synthetic_lego"
 TINY = {"n_levels": 8, "log2_hashmap_size": 14, "max_resolution": 128, "occupancy_resolution": 32,
         "occupancy_samples": 1 << 15, "steps_per_diagonal": 256, "samples_per_step": 1 << 13,
         "max_rays_per_step": 4096, "eval_every_seconds": 3600, "checkpoint_every_seconds": 1e6,
-        "mesh_resolution": 64, "mesh_faces": 5000, "mesh_threshold": 5.0, "hidden": 32}
+        "mesh_resolution": 64, "mesh_faces": 5000, "mesh_threshold": 5.0, "hidden": 32,
+        "render_occupancy_resolution": 64}
 
 
 def _tiny_scene(datasets: Path, n_train: int = 12, n_test: int = 2, scale: float = 0.25):

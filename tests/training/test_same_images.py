@@ -43,7 +43,9 @@ else:
     opts = {"n_levels": 8, "log2_hashmap_size": 14, "max_resolution": 128, "occupancy_resolution": 32,
             "occupancy_samples": 1 << 15, "steps_per_diagonal": 256, "samples_per_step": 1 << 13,
             "max_rays_per_step": 4096, "eval_every_seconds": 3600, "checkpoint_every_seconds": 1e6,
-            "hidden": 32, "max_steps": 120, "max_seconds": 86400, "export_mesh": False, "export_onnx": False}
+            "hidden": 32, "max_steps": 120, "max_seconds": 86400, "export_mesh": False, "export_onnx": False,
+            # the renderer as it was (training grid, transmittance 1e-4, colour by alpha); BEFORE ignores them
+            "render_occupancy_resolution": 0, "render_min_transmittance": 1e-4, "render_min_weight": 0}
 m = train(scene, Path(out), "preview", opts, ctx)
 print(json.dumps({"views": m["views"], "curve": [[p["step"], p["psnr"]] for p in m["curve"]],
                   "steps": m["steps"], "n_gaussians": m.get("n_gaussians")}))

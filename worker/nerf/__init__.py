@@ -1,4 +1,5 @@
-"""NeRF method: Instant-NGP-style hash grid + tiny MLPs, occupancy grid for empty-space skipping,
+"""NeRF method: Instant-NGP-style hash grid + tiny MLPs, occupancy grid for empty-space skipping, bounded or
+contracted scene space,
 native CPU kernels (worker/nerf/csrc) with torch references; ONNX and mesh exports.
 
 Surface (worker/methods.py): PRESETS, OPTIONS, NerfConfig, make_config, train(scene, out_dir, preset, options,
@@ -28,8 +29,7 @@ def train(scene: Scene, out_dir: Path, preset: str = "balanced", options: dict[s
 
     ctx = ctx or StageContext(out_dir=Path(out_dir))
     cfg = make_config(preset, options, scene)
-    # unbounded captures get a larger cube (scene.radius 3 in normalise), not a contraction: what lies
-    # beyond it is not modelled (docs/architecture.md, "Model size")
+    # real captures get a contracted field, synthetic sets a cube (worker/nerf/space.py, scene_model)
     return tr.train(scene, Path(out_dir), cfg, ctx)
 
 

@@ -62,6 +62,9 @@ class SamplingConfig:
         "grid)", min=0, max=512)
     render_min_transmittance: float = option(1e-2, "rendering stops a ray when its transmittance falls under this",
                                              min=1e-6, max=0.1)
+    # 0: the rule before sample weights (colour where a sample's own alpha is >= 1e-4)
+    render_min_weight: float = option(1e-3, "rendering evaluates colour only for samples of at least this weight",
+                                      offered=False)
     samples_per_step: int = option(1 << 17, "target field samples per training step (the ray count adapts)",
                                    min=1024, max=1 << 22)
     max_rays_per_step: int = option(1 << 16, "most rays a training step draws", offered=False)
@@ -209,7 +212,7 @@ def config_from_dict(saved: dict[str, Any]) -> NerfConfig:
 
 
 # what a resumed run may change: how long it runs, how often it evaluates and saves, what it exports
-_BUDGET_KEYS = {"render_occupancy_resolution", "render_min_transmittance", "max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views",
+_BUDGET_KEYS = {"render_occupancy_resolution", "render_min_transmittance", "render_min_weight", "max_seconds", "max_steps", "eval_every_seconds", "checkpoint_every_seconds", "eval_max_views",
                 "export_onnx", "export_mesh", "onnx_render_check", "mesh_resolution", "mesh_faces", "mesh_threshold",
                 "mesh_obj", "min_psnr", "early_stop_patience", "preset"}
 

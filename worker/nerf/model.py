@@ -96,8 +96,8 @@ class Model:
         return self._baked[1]
 
     def _infer_args(self) -> dict[str, Any]:
-        # colour only for samples of weight >= 1e-3 (lego: -0.01 dB, a third fewer colour evaluations)
-        return {"t_thresh": self.cfg.sampling.render_min_transmittance, "cone": self.cone, "min_weight": 1e-3}
+        sp = self.cfg.sampling
+        return {"t_thresh": sp.render_min_transmittance, "cone": self.cone, "min_weight": sp.render_min_weight}
 
     def render(self, cam: Camera) -> np.ndarray:
         with torch.no_grad():

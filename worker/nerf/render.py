@@ -71,9 +71,9 @@ class OccupancyGrid:
 
     def _threshold_cells(self) -> None:
         known = self.density >= 0
-        mean = self.density[known].mean().item() if known.any() else self.threshold
-        thr = min(self.threshold, mean)
         dens = self.density if self.factor is None else self.density * self.factor
+        mean = dens[known].mean().item() if known.any() else self.threshold
+        thr = min(self.threshold, mean)
         self.occ = (dens > thr) | (~known)
         self.mips = kernels.occupancy_mips(self.occ)
         self.version += 1
@@ -148,7 +148,8 @@ def _split_apply(fn, n: int, chunk: int, *xs: torch.Tensor) -> torch.Tensor:
 
 def _shade(field: FieldFn, x01, dirs, dts, counts, T, bg, chunk: int, min_weight: float):
     """Density of every sample; colour where the sample's weight (from the ray's carried T) is at least
-    min_weight, the background colour elsewhere (a field without infer_density: colour everywhere)."""
+    min_weight (0: where its alpha is at least 1e-4), the background colour elsewhere (a field without
+    infer_density: colour everywhere)."""
     S = x01.shape[0]
     dens = getattr(field, "infer_density", None)
     if dens is None:
@@ -157,8 +158,10 @@ def _shade(field: FieldFn, x01, dirs, dts, counts, T, bg, chunk: int, min_weight
     out = [dens(a) for a in x01.split(chunk)]
     sig = torch.cat([o[0] for o in out]).float().contiguous()
     enc = torch.cat([o[1] for o in out]) if len(out) > 1 else out[0][1]
-    w = kernels.weights_infer(sig, dts, counts, T)
-    keep = torch.nonzero(w >= min_weight).squeeze(1)
+    if min_weight > 0:
+        keep = torch.nonzero(kernels.weights_infer(sig, dts, counts, T) >= min_weight).squeeze(1)
+    else:  # the rule before weights: the sample's own alpha
+        keep = torch.nonzero(sig * dts >= 1e-4).squeeze(1)
     rgb = bg.to(x01).expand(S, 3).clone()
     if keep.numel():
         rgb[keep] = _split_apply(field.infer_color, keep.numel(), chunk, enc[keep], dirs[keep]).float()
