@@ -57,6 +57,7 @@ tags:
   - name: uploads
   - name: jobs
   - name: artifacts
+  - name: videos
   - name: operations
 paths:
   /healthz:
@@ -350,6 +351,38 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/videos:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [videos]
+      summary: Render a fly-through video of a finished gaussians or nerf job (a video job on the queue)
+      description: |
+        Queues a job of method `video` whose options name this job (`source_job_id`) and the video. Follow it
+        like any job (GET /jobs/{id}, its events, cancel); when it succeeds its artifact `video.mp4` is an
+        H.264 MP4 of `round(seconds × fps)` frames of `width`×`height`. 409 `NOT_RENDERABLE` for an sfm (or
+        video) job, 409 `JOB_NOT_FINISHED` until the job has succeeded; 422 for a path out of range
+        (more than 3600 frames, a `keyframes` path with fewer than two keyframes).
+      operationId: createVideo
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/VideoCreate"}}}
+      responses:
+        "201": {description: Queued, content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+    get:
+      tags: [videos]
+      summary: The video jobs made from this job, newest first
+      operationId: listVideos
+      responses:
+        "200": {description: Video jobs, content: {application/json: {schema: {$ref: "#/components/schemas/JobList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/deliveries:
     parameters: [{$ref: "#/components/parameters/JobId"}]
     get:
@@ -621,6 +654,25 @@ components:
         preset: {type: string, default: balanced}
         options: {type: object, additionalProperties: true}
         callback_url: {type: string, format: uri, maxLength: 2048, description: "POSTed the Job document on each terminal state (see Webhooks); 422 CALLBACK_URL_REFUSED unless http(s) to a public host"}
+    VideoKeyframe:
+      type: object
+      required: [position]
+      description: "A pose in the scene's normalised frame (the render API's): where the camera is, and its rotation or a point it looks at"
+      properties:
+        position: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+        rotation: {type: array, items: {type: number}, minItems: 4, maxItems: 4, description: "unit quaternion [w, x, y, z] of the camera-to-world rotation (OpenCV axes)"}
+        look_at: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "used when rotation is absent; the image's up follows the cameras' mean up"}
+        time: {type: number, description: "when the path passes the keyframe (any unit, increasing; only ratios count); absent on every keyframe: evenly spaced"}
+    VideoCreate:
+      type: object
+      properties:
+        path: {type: string, enum: [orbit, spiral, training, keyframes], default: orbit, description: "orbit: a circle around the point the cameras look at, at their mean height and distance; spiral: two turns rising and falling; training: a Catmull-Rom spline through the training cameras in capture (name) order; keyframes: the spline through `keyframes`, rotations slerped"}
+        keyframes: {type: array, items: {$ref: "#/components/schemas/VideoKeyframe"}, maxItems: 200}
+        seconds: {type: number, minimum: 0.5, maximum: 120, default: 4}
+        fps: {type: integer, minimum: 1, maximum: 60, default: 24}
+        width: {type: integer, minimum: 64, maximum: 1920, multipleOf: 2, default: 640}
+        height: {type: integer, minimum: 64, maximum: 1920, multipleOf: 2, default: 360}
+        fov_deg: {type: [number, "null"], minimum: 10, maximum: 120, description: "vertical field of view; absent or null: the training cameras' mean"}
     JobError:
       type: object
       required: [code, message]
@@ -706,7 +758,7 @@ components:
         name: {type: string}
         bytes: {type: integer}
         media_type: {type: string}
-        kind: {type: string, description: "model | splat | mesh | onnx | cameras | points | report | render"}
+        kind: {type: string, description: "model | splat | mesh | onnx | cameras | points | report | render | video"}
     ArtifactList:
       type: object
       required: [items]

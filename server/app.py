@@ -76,10 +76,10 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.add_exception_handler(DBAPIError, problems.on_database_error)
     app.add_exception_handler(Exception, problems.on_unhandled)
 
-    from server.routes import artifacts, jobs, ops, scenes, stream, uploads
+    from server.routes import artifacts, jobs, ops, scenes, stream, uploads, videos
 
     app.include_router(ops.root)
-    for module in (ops, scenes, uploads, jobs, artifacts, stream):
+    for module in (ops, scenes, uploads, jobs, artifacts, videos, stream):
         app.include_router(module.router, prefix=API)
     _mount_web(app)
     return app

@@ -10,7 +10,10 @@ import cv2
 import numpy as np
 
 from server.problems import Problem
+from worker.render import RENDERABLE, make_camera, model_stamp, open_job_renderer, to_uint8
 from worker.scene import Camera, Scene
+
+__all__ = ["get_renderer", "make_camera", "parse_pose", "render_frame", "render_jpeg"]
 
 _lock = threading.Lock()
 
@@ -41,26 +44,16 @@ def _cameras(job_dir: Path) -> list[Camera]:
     return Scene.load(job_dir / "scene").cameras
 
 
-def make_camera(c2w: np.ndarray, w: int, h: int, fov_deg: float) -> Camera:
-    f = 0.5 * h / math.tan(math.radians(fov_deg) / 2)
-    return Camera("view", "", w, h, f, f, w / 2, h / 2, c2w.tolist())
-
-
 def _checkpoint_stamp(job_dir: Path) -> float:
-    model = job_dir / "model"
-    if not model.is_dir():
-        return -1.0
-    stamps = [p.stat().st_mtime for p in model.rglob("*") if p.is_file()]
-    return max(stamps) if stamps else -1.0
+    return model_stamp(job_dir, "gaussians")
 
 
 def get_renderer(st, job_id: str, method: str):
+    if method not in ("sfm", *RENDERABLE):
+        raise Problem(409, f"A {method} job has no view to render.", "NOT_RENDERABLE",
+                      "Open the job it was made from.")
     job_dir = st.storage.job_dir(job_id)
-    if method == "sfm":
-        stamp = (job_dir / "scene" / "points.npz")
-        key = stamp.stat().st_mtime if stamp.exists() else -1.0
-    else:
-        key = _checkpoint_stamp(job_dir)
+    key = model_stamp(job_dir, method)
     if key < 0:
         raise Problem(409, "Nothing to render yet: the job has no checkpoint.", "CONFLICT",
                       "Wait until training has written its first checkpoint.")
@@ -68,15 +61,7 @@ def get_renderer(st, job_id: str, method: str):
         cached = st.renderers.get(job_id)
         if cached and cached[0] == key:
             return cached[1]
-        if method == "sfm":
-            from worker.pointcloud import PointRenderer
-
-            r = PointRenderer.from_job(job_dir)
-        else:
-            from worker.context import pick_device
-            from worker.methods import get_method
-
-            r = get_method(method).open_renderer(job_dir, pick_device(st.settings.device))
+        r = open_job_renderer(job_dir, method, st.settings.device)
         st.renderers[job_id] = (key, r)
         return r
 
@@ -85,7 +70,7 @@ def render_frame(st, job_id: str, method: str, c2w: np.ndarray, w: int, h: int, 
                  quality: int = 85) -> bytes:
     renderer = get_renderer(st, job_id, method)
     img = renderer.render(make_camera(c2w, w, h, fov))
-    bgr = (np.clip(img, 0, 1)[..., ::-1] * 255 + 0.5).astype(np.uint8)
+    bgr = np.ascontiguousarray(to_uint8(img)[..., ::-1])
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise Problem(500, "JPEG encoding failed.", "INTERNAL")

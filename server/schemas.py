@@ -52,6 +52,27 @@ class JobCreate(BaseModel):
     callback_url: str | None = Field(default=None, max_length=2048)
 
 
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+VideoPathKind = Literal["orbit", "spiral", "training", "keyframes"]
+
+
+class VideoKeyframe(BaseModel):
+    position: Vec3
+    rotation: Annotated[list[float], Field(min_length=4, max_length=4)] | None = None
+    look_at: Vec3 | None = None
+    time: float | None = None
+
+
+class VideoCreate(BaseModel):
+    path: VideoPathKind = "orbit"
+    keyframes: list[VideoKeyframe] = Field(default_factory=list, max_length=200)
+    seconds: float = Field(default=4.0, ge=0.5, le=120)
+    fps: int = Field(default=24, ge=1, le=60)
+    width: int = Field(default=640, ge=64, le=1920, multiple_of=2)
+    height: int = Field(default=360, ge=64, le=1920, multiple_of=2)
+    fov_deg: float | None = Field(default=None, ge=10, le=120)
+
+
 # ------------------------------------------------------------------------------------------------- errors
 
 class Problem(Body):
@@ -287,7 +308,7 @@ class Artifact(Body):
     bytes: int
     media_type: str
     kind: str | MISSING = Field(default=MISSING,
-                                description="model | splat | mesh | onnx | cameras | points | report | render")
+                                description="model | splat | mesh | onnx | cameras | points | report | render | video")
 
 
 class ArtifactList(Body):

@@ -29,6 +29,7 @@ HINTS: dict[str, str] = {
     "WORKER_LOST": "The worker stopped answering; the job was retried on another worker.",
     "CANCELED": "The job was canceled on request.",
     "TIMEOUT": "The job ran past its time limit: use a smaller preset.",
+    "SOURCE_MISSING": "The job a video was made from was deleted or never finished: make the video again.",
     "INTERNAL": "An unexpected error: report the job id.",
 }
 

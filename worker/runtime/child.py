@@ -118,6 +118,22 @@ def materialise_inputs(db: Database, storage: Storage, job: Job) -> Path:
     return folder
 
 
+def execute(db: Database, storage: Storage, job: Job, scene_row: Scene, ctx: JobContext) -> dict[str, Any]:
+    """What the job is: a video of a finished job (worker/video/job.py), else the pipeline on its scene."""
+    out = storage.job_dir(job.id)
+    if job.method == "video":
+        from worker.video.job import run_video_job
+
+        return run_video_job(storage.job_dir(job.options["source_job_id"]), out, dict(job.options), ctx)
+    from worker.pipeline import ReconstructRequest, reconstruct
+
+    images = materialise_inputs(db, storage, job)
+    req = ReconstructRequest(input_path=images, out_dir=out, method=job.method, preset=job.preset,
+                             options=dict(job.options), eval_split=job.options.get("eval_split", "auto"),
+                             sfm_cache=storage.scene_dir(scene_row.id) / "sfm")
+    return reconstruct(req, ctx)
+
+
 def _memory_budget(budget: int | None) -> int:
     """The budget the supervising worker enforces on this process tree (it kills the tree above it)."""
     import psutil
@@ -153,14 +169,8 @@ def main(job_id: str) -> int:
     ctx.cancel_check = ctx._cancel_requested
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(Canceled()))
     result: dict[str, Any]
-    from worker.pipeline import ReconstructRequest, reconstruct
-
     try:
-        images = materialise_inputs(db, storage, job)
-        req = ReconstructRequest(input_path=images, out_dir=out, method=job.method, preset=job.preset,
-                                 options=dict(job.options), eval_split=job.options.get("eval_split", "auto"),
-                                 sfm_cache=storage.scene_dir(scene_row.id) / "sfm")
-        report = reconstruct(req, ctx)
+        report = execute(db, storage, job, scene_row, ctx)
         result = {"state": "succeeded", "metrics": report.get("metrics", {}), "error": None}
     except Canceled:
         result = {"state": "canceled", "error": {"code": "CANCELED", "message": "Canceled on request.",

@@ -46,6 +46,7 @@ ARTIFACTS = {
     "mesh.ply": ("exports/mesh.ply", "application/octet-stream", "mesh"),
     "mesh.obj": ("exports/mesh.obj", "text/plain", "mesh"),
     "field.onnx": ("exports/field.onnx", "application/octet-stream", "onnx"),
+    "video.mp4": ("video.mp4", "video/mp4", "video"),  # a video job's fly-through (worker/video/)
     "log.txt": ("log.txt", "text/plain", "report"),
 }
 
