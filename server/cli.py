@@ -1,4 +1,4 @@
-"""The `photofield` command: serve, worker, reconstruct, bench, token, webhook-secret."""
+"""The `photofield` command: serve, worker, reconstruct, render, bench, token, webhook-secret."""
 
 from __future__ import annotations
 
@@ -154,6 +154,32 @@ def reconstruct(input: Path = typer.Argument(..., help="Folder of images, zip, v
     summary = {k: m.get(k) for k in ("psnr", "ssim", "train_seconds", "n_gaussians", "n_params", "model_bytes")
                if k in m}
     typer.echo(json.dumps({"status": report["status"], "out": str(out), **summary}))
+
+
+@app.command()
+def render(job_dir: Path = typer.Argument(..., help="A finished gaussians or nerf job's folder (reconstruct --out)"),
+           out: Path = typer.Option(Path("fly.mp4"), "--out", help="The MP4 to write"),
+           path: str = typer.Option("orbit", help="orbit | spiral | training | keyframes"),
+           keyframes: Path | None = typer.Option(None, help="keyframes path: JSON list of {position, rotation | "
+                                                            "look_at, time} in the normalised frame"),
+           seconds: float = 4.0, fps: int = 24, width: int = 640, height: int = 360,
+           fov: float | None = typer.Option(None, help="Vertical field of view (default: the cameras' mean)"),
+           device: str = typer.Option("auto", help="auto | cpu | cuda")):
+    """Render a fly-through video (H.264 MP4) of a finished job along a camera path, offline."""
+    from worker.video.flythrough import render_video
+    from worker.video.job import config_from_options
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    opts = {"path": path, "seconds": seconds, "fps": fps, "width": width, "height": height, "fov_deg": fov}
+    if keyframes is not None:
+        opts["keyframes"] = json.loads(keyframes.read_text())
+    started = time.monotonic()
+    try:
+        stats = render_video(job_dir, config_from_options(opts), out, device=device)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(json.dumps({"out": str(out), **stats, "wall_seconds": round(time.monotonic() - started, 2)}))
 
 
 @app.command()

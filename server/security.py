@@ -64,13 +64,14 @@ class TokenInUrlGuard:
 
 # The built web client (web/dist) loads its own scripts and styles only. The splat viewer (Spark) compiles
 # WebAssembly ('wasm-unsafe-eval', which allows no JavaScript eval) in a worker it starts from a blob: URL;
-# frames and downloads are blob: URLs; the favicon is a data: URL. The WebSocket is same-origin ('self').
+# frames, videos and downloads are blob: URLs; the favicon is a data: URL. The WebSocket is same-origin ('self').
 CSP: dict[str, str] = {
     "default-src": "'self'",
     "script-src": "'self' 'wasm-unsafe-eval'",
     "worker-src": "'self' blob:",
     "style-src": "'self'",
     "img-src": "'self' data: blob:",
+    "media-src": "'self' blob:",  # a fly-through video plays from the blob: URL it was fetched into
     "connect-src": "'self'",
     "font-src": "'self'",
     "object-src": "'none'",

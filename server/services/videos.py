@@ -43,7 +43,7 @@ def check_path(body: schemas.VideoCreate) -> None:
         if k.rotation is not None and math.hypot(*k.rotation) < 1e-6:
             raise Problem(422, f"Keyframe {i}'s rotation is not a rotation (zero quaternion).", "VALIDATION_ERROR")
     times = [k.time for k in keys]
-    if any(t is not None for t in times) and (None in times or any(b <= a for a, b in zip(times, times[1:]))):
+    if any(t is not None for t in times) and (None in times or any(b <= a for a, b in zip(times, times[1:], strict=False))):
         raise Problem(422, "Keyframe times must be given on every keyframe and increase.", "VALIDATION_ERROR")
 
 

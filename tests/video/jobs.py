@@ -62,3 +62,27 @@ def make_nerf_job(job_dir: Path) -> Path:
     (job_dir / "model").mkdir(parents=True, exist_ok=True)
     save_checkpoint(job_dir / "model" / CKPT, model, None, {"step": 0})
     return job_dir
+
+
+def add_finished_job(db, data_dir: Path, owner_name: str, scene_id: str, method: str = "gaussians") -> str:
+    """A succeeded job row of `method` on the scene, its folder made as above: what a worker leaves."""
+    from sqlalchemy import select
+
+    from worker.store import Job, Owner, utcnow
+
+    with db.session() as s:
+        owner = s.scalars(select(Owner).where(Owner.name == owner_name)).one()
+        job = Job(scene_id=scene_id, owner_id=owner.id, method=method, preset="preview", options={},
+                  pool="gpu" if method != "sfm" else "cpu", state="succeeded", created_at=utcnow(),
+                  finished_at=utcnow(), metrics={}, warnings=[])
+        s.add(job)
+        s.flush()
+        job_id = job.id
+    folder = Path(data_dir) / "jobs" / job_id
+    if method == "nerf":
+        make_nerf_job(folder)
+    elif method == "gaussians":
+        make_gaussians_job(folder)
+    else:
+        write_scene(folder, method)
+    return job_id

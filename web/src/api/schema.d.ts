@@ -376,6 +376,33 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/jobs/{job_id}/videos": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        /** The video jobs made from this job, newest first */
+        get: operations["listVideos"];
+        put?: never;
+        /**
+         * Render a fly-through video of a finished gaussians or nerf job (a video job on the queue)
+         * @description Queues a job of method `video` whose options name this job (`source_job_id`) and the video. Follow it
+         *     like any job (GET /jobs/{id}, its events, cancel); when it succeeds its artifact `video.mp4` is an
+         *     H.264 MP4 of `round(seconds × fps)` frames of `width`×`height`. 409 `NOT_RENDERABLE` for an sfm (or
+         *     video) job, 409 `JOB_NOT_FINISHED` until the job has succeeded; 422 for a path out of range
+         *     (more than 3600 frames, a `keyframes` path with fewer than two keyframes).
+         */
+        post: operations["createVideo"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
     "/api/v1/jobs/{job_id}/deliveries": {
         parameters: {
             query?: never;
@@ -674,6 +701,35 @@ export interface components {
              */
             callback_url?: string;
         };
+        /** @description A pose in the scene's normalised frame (the render API's): where the camera is, and its rotation or a point it looks at */
+        VideoKeyframe: {
+            position: number[];
+            /** @description unit quaternion [w, x, y, z] of the camera-to-world rotation (OpenCV axes) */
+            rotation?: number[];
+            /** @description used when rotation is absent; the image's up follows the cameras' mean up */
+            look_at?: number[];
+            /** @description when the path passes the keyframe (any unit, increasing; only ratios count); absent on every keyframe: evenly spaced */
+            time?: number;
+        };
+        VideoCreate: {
+            /**
+             * @description orbit: a circle around the point the cameras look at, at their mean height and distance; spiral: two turns rising and falling; training: a Catmull-Rom spline through the training cameras in capture (name) order; keyframes: the spline through `keyframes`, rotations slerped
+             * @default orbit
+             * @enum {string}
+             */
+            path: "orbit" | "spiral" | "training" | "keyframes";
+            keyframes?: components["schemas"]["VideoKeyframe"][];
+            /** @default 4 */
+            seconds: number;
+            /** @default 24 */
+            fps: number;
+            /** @default 640 */
+            width: number;
+            /** @default 360 */
+            height: number;
+            /** @description vertical field of view; absent or null: the training cameras' mean */
+            fov_deg?: number | null;
+        };
         JobError: {
             code: string;
             message: string;
@@ -771,7 +827,7 @@ export interface components {
             name: string;
             bytes: number;
             media_type: string;
-            /** @description model | splat | mesh | onnx | cameras | points | report | render */
+            /** @description model | splat | mesh | onnx | cameras | points | report | render | video */
             kind?: string;
         };
         ArtifactList: {
@@ -1414,6 +1470,63 @@ export interface operations {
         responses: {
             /** @description Job */
             200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Job"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            409: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    listVideos: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Video jobs */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["JobList"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    createVideo: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["VideoCreate"];
+            };
+        };
+        responses: {
+            /** @description Queued */
+            201: {
                 headers: {
                     [name: string]: unknown;
                 };

@@ -2,7 +2,8 @@
 import { authHeaders, problemFromText, streamUrl } from "../api/client";
 import { LatestFrameScheduler, frameSize, type FrameRequest } from "./frames";
 import { h } from "./dom";
-import { orbitPose, pan, rotate, zoom, type OrbitState } from "./orbit";
+import { orbitPose, pan, rotate, zoom, type OrbitState, type Vec3 } from "./orbit";
+import { project } from "./campath";
 
 const IDLE_MS = 180;
 
@@ -34,6 +35,8 @@ export class StreamView {
   private home: OrbitState;
   orbit: OrbitState;
   private ro: ResizeObserver;
+  private overlay: HTMLCanvasElement;
+  private path: { line: Vec3[]; marks: Vec3[] } = { line: [], marks: [] };
 
   constructor(private opts: StreamViewOpts) {
     this.orbit = opts.orbit;
@@ -44,7 +47,9 @@ export class StreamView {
     });
     this.ctx = this.canvas.getContext("2d")!;
     this.hud = h("div", { class: "hud", "data-testid": "hud", "aria-live": "off" });
-    this.element = h("div", { class: "viewport" }, this.canvas, this.hud);
+    // A camera path (the fly-through's preview) drawn over the frames, projected with the current pose.
+    this.overlay = h("canvas", { class: "overlay", "data-testid": "path-overlay", "data-points": 0, "aria-hidden": "true" });
+    this.element = h("div", { class: "viewport" }, this.canvas, this.overlay, this.hud);
     this.sched = new LatestFrameScheduler((r) => this.send(r), 8000);
     this.bindInput();
     this.ro = new ResizeObserver(() => this.resize());
@@ -56,6 +61,54 @@ export class StreamView {
       this.drawHud();
     }, 2500);
     void this.connect();
+  }
+
+  /** Draws `line` (a sampled path) and `marks` (its keyframes) over the view; empty lists clear it. */
+  setPath(line: Vec3[], marks: Vec3[] = []): void {
+    this.path = { line, marks };
+    this.drawOverlay();
+  }
+
+  private drawOverlay(): void {
+    const r = this.canvas.getBoundingClientRect();
+    const dpr = Math.min(2, window.devicePixelRatio || 1);
+    const w = Math.max(1, Math.round(r.width * dpr));
+    const hh = Math.max(1, Math.round(r.height * dpr));
+    if (this.overlay.width !== w || this.overlay.height !== hh) {
+      this.overlay.width = w;
+      this.overlay.height = hh;
+    }
+    const g = this.overlay.getContext("2d");
+    if (!g) return;
+    g.clearRect(0, 0, w, hh);
+    const pose = orbitPose(this.orbit);
+    const px = (p: Vec3) => project(p, pose, this.orbit.fov, w, hh);
+    let drawn = 0;
+    g.strokeStyle = "#ffcc33";
+    g.lineWidth = 2 * dpr;
+    g.beginPath();
+    let pen = false;
+    for (const p of this.path.line) {
+      const q = px(p);
+      if (!q) {
+        pen = false;
+        continue;
+      }
+      if (pen) g.lineTo(q[0], q[1]);
+      else g.moveTo(q[0], q[1]);
+      pen = true;
+      drawn++;
+    }
+    g.stroke();
+    g.fillStyle = "#ff6633";
+    for (const p of this.path.marks) {
+      const q = px(p);
+      if (!q) continue;
+      g.beginPath();
+      g.arc(q[0], q[1], 4 * dpr, 0, 2 * Math.PI);
+      g.fill();
+    }
+    this.overlay.dataset.points = String(drawn);
   }
 
   get frames(): number {
@@ -182,6 +235,7 @@ export class StreamView {
       this.canvas.width = w;
       this.canvas.height = hh;
       this.requestFrame();
+      this.drawOverlay();
     }
   }
 
@@ -196,6 +250,7 @@ export class StreamView {
   private change(next: OrbitState): void {
     this.orbit = next;
     this.moving = true;
+    if (this.path.line.length || this.path.marks.length) this.drawOverlay();
     this.requestFrame();
     if (this.idleTimer) clearTimeout(this.idleTimer);
     this.idleTimer = setTimeout(() => {

@@ -3,7 +3,9 @@ import { clear, h } from "../lib/dom";
 import { formatBytes } from "../lib/format";
 import { TERMINAL, watchJob } from "../lib/liveJob";
 import { camerasInFrames, defaultOrbit, orbitFromCameras, type CamerasDoc, type OrbitState } from "../lib/orbit";
+import { orbitPose } from "../lib/orbit";
 import { StreamView } from "../lib/streamView";
+import { videoPanel } from "../lib/videoPanel";
 
 type Tab = "stream" | "splat" | "mesh";
 
@@ -96,13 +98,18 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
           })))
       : h("p", { class: "muted" }, "No artifacts yet."));
 
+  let stream: StreamView | null = null;
+  // Fly-through videos of a finished trained job; keyframes come from (and their path is drawn in) the stream.
+  const video = job.state === "succeeded" && (job.method === "gaussians" || job.method === "nerf")
+    ? videoPanel({ jobId: id, pose: () => (stream ? orbitPose(stream.orbit) : null), fov: () => stream?.orbit.fov ?? orbit.fov,
+        showPath: (line, marks) => stream?.setPath(line, marks) })
+    : null;
   root.append(
     title,
     h("p", {}, h("a", { href: `#/jobs/${id}` }, "← Job details"), " · ", h("span", { class: "muted" }, camNote)),
-    tabs, stage, status, downloads,
+    tabs, stage, status, video?.element ?? "", downloads,
   );
 
-  let stream: StreamView | null = null;
   let view3d: { dispose(): void } | null = null;
   let current: Tab | null = null;
   let token = 0;
@@ -173,6 +180,7 @@ export async function viewerPage(root: HTMLElement, [id]: string[]): Promise<() 
   const stopWatch = TERMINAL.has(job.state) ? () => {} : watchJob(job, { onJob: (j) => { job = j; setTitle(); } });
   return () => {
     stopWatch();
+    video?.dispose();
     token++;
     teardown();
   };
