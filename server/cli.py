@@ -184,10 +184,10 @@ def render(job_dir: Path = typer.Argument(..., help="A finished gaussians or ner
 
 @app.command()
 def bench(suite: str = typer.Argument("sfm", help="sfm | gaussians | nerf | speed-accuracy | stability | size | "
-                                                  "load | stream"),
+                                                  "video | load | stream"),
           out: Path = typer.Option(Path("out/bench"), "--out"), quick: bool = False,
           datasets: str = typer.Option("", help="speed-accuracy, size: comma list of datasets (default all)"),
-          methods: str = typer.Option("", help="speed-accuracy, stability, size: comma list of methods"),
+          methods: str = typer.Option("", help="speed-accuracy, stability, size, video: comma list of methods"),
           presets: str = typer.Option("", help="speed-accuracy: comma list of presets"),
           charts: bool = typer.Option(False, "--charts", help="speed-accuracy, stability, size: run nothing, "
                                                                "redraw the CSV, JSON and charts from --out's runs"),

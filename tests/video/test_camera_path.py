@@ -9,8 +9,17 @@ import numpy as np
 import pytest
 
 from tests.video.jobs import ring_cameras
-from worker.video.camera_path import (Keyframe, VideoConfig, camera_path, keyframe_path, matrix_to_quat,
-                                      pose_spline, quat_to_matrix, rig_of, slerp)
+from worker.video.camera_path import (
+    Keyframe,
+    VideoConfig,
+    camera_path,
+    keyframe_path,
+    matrix_to_quat,
+    pose_spline,
+    quat_to_matrix,
+    rig_of,
+    slerp,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
