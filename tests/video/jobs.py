@@ -26,8 +26,11 @@ def ring_cameras(n: int = 8, radius: float = 3.0, height: float = 0.8, w: int = 
 
 
 def write_scene(job_dir: Path, method: str, cameras: list[Camera] | None = None) -> Scene:
+    from worker.pipeline import export_scene
+
     scene = Scene(cameras=cameras or ring_cameras(), background="black", radius=1.5, source="transforms")
     scene.save(job_dir / "scene")
+    export_scene(scene, job_dir / "exports")  # cameras.json: where the viewer starts
     (job_dir / "report.json").write_text(json.dumps({"method": method, "status": "succeeded"}))
     return scene
 
@@ -65,9 +68,11 @@ def make_nerf_job(job_dir: Path) -> Path:
 
 
 def add_finished_job(db, data_dir: Path, owner_name: str, scene_id: str, method: str = "gaussians") -> str:
-    """A succeeded job row of `method` on the scene, its folder made as above: what a worker leaves."""
+    """A succeeded job row of `method` on the scene, its folder made as above and its artifacts registered:
+    what a worker leaves."""
     from sqlalchemy import select
 
+    from worker.runtime.worker import register_artifacts
     from worker.store import Job, Owner, utcnow
 
     with db.session() as s:
@@ -85,4 +90,5 @@ def add_finished_job(db, data_dir: Path, owner_name: str, scene_id: str, method:
         make_gaussians_job(folder)
     else:
         write_scene(folder, method)
+    register_artifacts(db, job_id, folder)
     return job_id
