@@ -11,7 +11,7 @@ from server import schemas
 from server.app import AppState
 from server.auth import Principal
 from server.problems import Problem
-from server.services.common import owned_job
+from server.services.common import ensure_job, owned_job
 from server.services.jobs import ACTIVE, job_out
 from worker.render import RENDERABLE
 from worker.runtime import jobs as jobstate
@@ -56,6 +56,7 @@ def video_options(source: Job, body: schemas.VideoCreate) -> dict:
 def create_video(st: AppState, p: Principal, job_id: str, body: schemas.VideoCreate) -> schemas.Job:
     """Queues a video job: 404 for a job the caller may not see, 409 for one that cannot be rendered or has
     not succeeded, 422 for a path out of range, 429 past the owner's concurrent jobs."""
+    ensure_job(st.db, p, job_id)  # a job the caller may not see is 404 whatever the body says
     check_path(body)
     with st.db.session() as s:
         source = owned_job(s, p, job_id)
