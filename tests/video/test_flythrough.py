@@ -48,16 +48,19 @@ def test_video_decodes_to_the_frames_and_size_asked(tmp_path, method):
 
 def test_cancel_stops_between_frames_and_leaves_no_video(tmp_path):
     job = make_gaussians_job(tmp_path / "job")
-    calls = {"n": 0}
+    canceled = {"flag": False, "frames": 0}
 
-    def cancel() -> bool:
-        calls["n"] += 1
-        return calls["n"] > 2
+    def on_event(kind: str, data: dict) -> None:
+        if kind == "progress":
+            canceled["frames"] = data["metrics"]["frames_done"]
+            if canceled["frames"] == 3:  # cancel arrives during the third frame; the next poll sees it
+                canceled["flag"] = True
+                ctx._last_cancel_poll = -1e9
 
-    ctx = StageContext(out_dir=tmp_path, cancel_check=cancel)
-    ctx._last_cancel_poll = -1e9
+    ctx = StageContext(out_dir=tmp_path, cancel_check=lambda: canceled["flag"], on_event=on_event)
     with pytest.raises(Canceled):
         render_video(job, VideoConfig(path="orbit", seconds=20, fps=10, width=64, height=64), tmp_path / "v.mp4", ctx)
+    assert canceled["frames"] == 3
     assert not (tmp_path / "v.mp4").exists() and not list(tmp_path.glob("*.tmp"))
 
 
