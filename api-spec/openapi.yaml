@@ -405,6 +405,7 @@ paths:
         "429": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /api/v1/jobs/{job_id}/videos:
     parameters: [{$ref: "#/components/parameters/JobId"}]
     post:
