@@ -39,6 +39,20 @@ info:
     before each try, which connects to the checked address; loopback, private, link-local and other
     non-public targets are allowed only where the deployment sets `PHOTOFIELD_ALLOW_PRIVATE_CALLBACKS`.
 
+    **Share links** (`POST /api/v1/jobs/{job_id}/shares`, owner only): an unguessable secret (shown once,
+    stored as its SHA-256) that opens `/s/{share}`, a read-only viewer of that one job, without signing in.
+    A share reaches only that job's summary (`GET /s/{share}/api/job`), its public artifacts (`splat`,
+    `mesh`, `cameras`, `render` and `video` kinds: never checkpoints, logs, reports, the SfM model or the
+    ONNX field), single-frame renders, and the frame stream (`WS /s/{share}/api/stream?ticket=` with a
+    ticket from `POST /s/{share}/api/tickets`). It is not a token: as a bearer token it answers 401 everywhere.
+    Nothing under `/s/` lists, writes or names another job. A revoked or expired share answers 404 at once.
+    `/s/` pages may be framed by any site (frame-ancestors *, no X-Frame-Options); `GET /s/{share}/embed`
+    returns the iframe snippet. Access logs show share secrets as `pfs_***`.
+
+    **First start**: while no owner exists, `photofield serve` prints a sign-in link `/signin?code=…`. The code
+    is good once, for 10 minutes, and is not a token: the page trades it with `POST /api/v1/auth/exchange` for a
+    bearer token of a new operator owner, kept in the page's storage.
+
     **Live frames** (`WS /api/v1/jobs/{job_id}/stream`, authenticated by the Authorization header or
     `?ticket=` with a `stream` ticket for the job, else closed with 4401; 4404 for a job the caller may not
     see; not expressible in OpenAPI): the client
@@ -58,6 +72,8 @@ tags:
   - name: jobs
   - name: artifacts
   - name: operations
+  - name: shares
+  - name: auth
 paths:
   /healthz:
     get:
@@ -455,6 +471,143 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
+  /api/v1/auth/exchange:
+    post:
+      tags: [auth]
+      summary: Trade a one-time sign-in code (printed by `photofield serve` on first start) for a bearer token
+      description: The code is good once, for 10 minutes; a used, expired or unknown code answers 401.
+      operationId: exchangeSigninCode
+      security: []
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/SigninExchange"}}}
+      responses:
+        "200": {description: A new bearer token, content: {application/json: {schema: {$ref: "#/components/schemas/SigninToken"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/shares:
+    parameters: [{$ref: "#/components/parameters/JobId"}]
+    post:
+      tags: [shares]
+      summary: Make a read-only share link to the job's viewer (the secret is shown once)
+      operationId: createShare
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/ShareCreate"}}}
+      responses:
+        "201": {description: The share with its secret and links, content: {application/json: {schema: {$ref: "#/components/schemas/ShareCreated"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+    get:
+      tags: [shares]
+      summary: The job's share links (never their secrets), newest first
+      operationId: listShares
+      responses:
+        "200": {description: Shares, content: {application/json: {schema: {$ref: "#/components/schemas/ShareList"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /api/v1/jobs/{job_id}/shares/{share_id}:
+    parameters:
+      - {$ref: "#/components/parameters/JobId"}
+      - {name: share_id, in: path, required: true, schema: {type: string}}
+    delete:
+      tags: [shares]
+      summary: Revoke a share link (it answers 404 from now on)
+      operationId: revokeShare
+      responses:
+        "204": {description: Revoked}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /s/{share}:
+    parameters: [{$ref: "#/components/parameters/ShareSecret"}]
+    get:
+      tags: [shares]
+      summary: The read-only viewer page of a shared job (the web client in share mode); frameable
+      operationId: sharePage
+      security: []
+      responses:
+        "200": {description: HTML page, content: {text/html: {schema: {type: string}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /s/{share}/embed:
+    parameters: [{$ref: "#/components/parameters/ShareSecret"}]
+    get:
+      tags: [shares]
+      summary: An iframe snippet that embeds the shared viewer
+      operationId: shareEmbed
+      security: []
+      parameters:
+        - {name: width, in: query, schema: {type: integer, minimum: 100, maximum: 4096, default: 800}}
+        - {name: height, in: query, schema: {type: integer, minimum: 100, maximum: 4096, default: 600}}
+      responses:
+        "200": {description: The snippet, content: {application/json: {schema: {$ref: "#/components/schemas/ShareEmbed"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /s/{share}/api/job:
+    parameters: [{$ref: "#/components/parameters/ShareSecret"}]
+    get:
+      tags: [shares]
+      summary: What the shared viewer shows of the job, with its public artifacts
+      operationId: sharedJob
+      security: []
+      responses:
+        "200": {description: The shared job, content: {application/json: {schema: {$ref: "#/components/schemas/SharedJob"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /s/{share}/api/artifacts/{name}:
+    parameters:
+      - {$ref: "#/components/parameters/ShareSecret"}
+      - {name: name, in: path, required: true, schema: {type: string}}
+    get:
+      tags: [shares]
+      summary: Download one public artifact of the shared job (Range requests supported)
+      operationId: sharedArtifact
+      security: []
+      responses:
+        "200": {description: The file, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
+        "206": {description: Partial content, content: {application/octet-stream: {schema: {type: string, format: binary}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "416": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /s/{share}/api/render:
+    parameters: [{$ref: "#/components/parameters/ShareSecret"}]
+    get:
+      tags: [shares]
+      summary: Render one view of the shared job as JPEG (as GET /api/v1/jobs/{job_id}/render)
+      operationId: sharedRender
+      security: []
+      parameters:
+        - {name: pose, in: query, required: true, schema: {type: string}}
+        - {name: w, in: query, schema: {type: integer, minimum: 16, maximum: 1920, default: 320}}
+        - {name: h, in: query, schema: {type: integer, minimum: 16, maximum: 1920, default: 240}}
+        - {name: fov, in: query, schema: {type: number, minimum: 5, maximum: 150, default: 50}}
+      responses:
+        "200": {description: JPEG frame, content: {image/jpeg: {schema: {type: string, format: binary}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /s/{share}/api/tickets:
+    parameters: [{$ref: "#/components/parameters/ShareSecret"}]
+    post:
+      tags: [shares]
+      summary: A 60-second `stream` ticket for WS /s/{share}/api/stream, bound to the share
+      description: The ticket stops opening streams once the share is revoked or expires. Scope `stream` only.
+      operationId: createShareTicket
+      security: []
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/TicketCreate"}}}
+      responses:
+        "201": {description: Ticket, content: {application/json: {schema: {$ref: "#/components/schemas/Ticket"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
 components:
   securitySchemes:
     bearer: {type: http, scheme: bearer}
@@ -462,6 +615,7 @@ components:
     SceneId: {name: scene_id, in: path, required: true, schema: {type: string}}
     JobId: {name: job_id, in: path, required: true, schema: {type: string}}
     UploadId: {name: upload_id, in: path, required: true, schema: {type: string}}
+    ShareSecret: {name: share, in: path, required: true, description: "the share's secret (pfs_…)", schema: {type: string}}
   responses:
     Problem:
       description: An error (RFC 9457)
@@ -706,12 +860,77 @@ components:
         name: {type: string}
         bytes: {type: integer}
         media_type: {type: string}
-        kind: {type: string, description: "model | splat | mesh | onnx | cameras | points | report | render"}
+        kind: {type: string, description: "model | splat | mesh | onnx | cameras | points | report | render | video"}
     ArtifactList:
       type: object
       required: [items]
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Artifact"}}
+    ShareCreate:
+      type: object
+      properties:
+        label: {type: string, maxLength: 200}
+        expires_in_seconds: {type: [integer, "null"], minimum: 60, maximum: 31536000, description: "none: until revoked"}
+    Share:
+      type: object
+      required: [id, job_id, label, prefix, created_at, expires_at, revoked]
+      properties:
+        id: {type: string}
+        job_id: {type: string}
+        label: {type: string}
+        prefix: {type: string, description: "the secret's first characters, to tell shares apart"}
+        created_at: {type: string, format: date-time}
+        expires_at: {type: [string, "null"], format: date-time}
+        revoked: {type: boolean}
+        expired: {type: boolean}
+    ShareCreated:
+      allOf:
+        - $ref: "#/components/schemas/Share"
+        - type: object
+          required: [secret, url, embed_url]
+          properties:
+            secret: {type: string, description: "shown once; only its SHA-256 is kept"}
+            url: {type: string, description: "the viewer page, /s/{secret}"}
+            embed_url: {type: string, description: "GET it for the iframe snippet"}
+    ShareList:
+      type: object
+      required: [items]
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Share"}}
+    ShareEmbed:
+      type: object
+      required: [html, url, width, height]
+      properties:
+        html: {type: string, description: "<iframe src=… width=… height=…>"}
+        url: {type: string}
+        width: {type: integer}
+        height: {type: integer}
+    SharedJob:
+      type: object
+      required: [method, preset, state, progress, label, artifacts, video]
+      properties:
+        method: {type: string}
+        preset: {type: string}
+        state: {$ref: "#/components/schemas/JobState"}
+        progress: {type: number}
+        finished_at: {type: [string, "null"], format: date-time}
+        label: {type: string}
+        expires_at: {type: [string, "null"], format: date-time}
+        metrics: {type: object, additionalProperties: true, description: "psnr, ssim, n_gaussians where known"}
+        artifacts: {type: array, items: {$ref: "#/components/schemas/Artifact"}}
+        video: {type: [string, "null"], description: "the name of the job's video artifact, if it has one"}
+    SigninExchange:
+      type: object
+      required: [code]
+      properties:
+        code: {type: string, minLength: 1, maxLength: 200}
+    SigninToken:
+      type: object
+      required: [token, owner, role]
+      properties:
+        token: {type: string, description: "a bearer token (pf_…); keep it secret"}
+        owner: {type: string}
+        role: {type: string}
     Worker:
       type: object
       required: [id, pool, state, heartbeat_age_seconds]

@@ -59,7 +59,8 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
 
     app = FastAPI(title="Photofield API", version="1.0.0", docs_url="/api/docs", redoc_url=None,
                   openapi_url="/api/openapi.json", lifespan=lifespan)
-    policy = HeaderPolicy()  # HeaderPolicy(framing={"/embed/": "*"}) once an embed route exists
+    # Share pages are made to be embedded anywhere (read-only, nothing to click-jack); the rest refuses framing.
+    policy = HeaderPolicy(framing={"/s/": "*"})
     app.state.pf = AppState(settings, db, Storage(settings.data_dir),
                             _limiter(settings),
                             ticket_key=tickets.load_key(settings.data_dir), header_policy=policy)
@@ -76,10 +77,11 @@ def create_app(settings: Settings | None = None, migrate: bool = True) -> FastAP
     app.add_exception_handler(DBAPIError, problems.on_database_error)
     app.add_exception_handler(Exception, problems.on_unhandled)
 
-    from server.routes import artifacts, jobs, ops, scenes, stream, uploads
+    from server.routes import artifacts, auth, jobs, ops, scenes, shares, stream, uploads
 
     app.include_router(ops.root)
-    for module in (ops, scenes, uploads, jobs, artifacts, stream):
+    app.include_router(shares.public)
+    for module in (ops, auth, scenes, uploads, jobs, artifacts, stream, shares):
         app.include_router(module.router, prefix=API)
     _mount_web(app)
     return app
@@ -103,12 +105,12 @@ def _mount_web(app: FastAPI) -> None:
     def web_index():
         if index.exists():
             return FileResponse(index)
-        return HTMLResponse(_FALLBACK_PAGE)
+        return HTMLResponse(FALLBACK_PAGE)
 
     @app.get("/{path:path}", include_in_schema=False)
     def web_files(path: str):
         # Files at the root of web/dist (favicon etc.); everything else is the single-page app.
-        if path.startswith(("api/", "healthz", "readyz", "metrics")):
+        if path.startswith(("api/", "healthz", "readyz", "metrics", "s/")):
             raise StarletteHTTPException(404, "Not found")
         candidate = (WEB_DIST / path).resolve()
         if candidate.is_file() and candidate.is_relative_to(WEB_DIST.resolve()):
@@ -118,6 +120,6 @@ def _mount_web(app: FastAPI) -> None:
         raise StarletteHTTPException(404, "Not found")
 
 
-_FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>Photofield</title></head>
+FALLBACK_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>Photofield</title></head>
 <body><h1>Photofield</h1><p>The web client is not built. Run <code>make web</code> (or <code>make serve</code>).
 The API lives under <a href="/api/docs">/api/v1</a>.</p></body></html>"""

@@ -39,6 +39,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
 
     settings = _settings(data)
     app_ = create_app(settings)  # migrates the database before workers start
+    _first_signin(app_.state.pf.db, host, port)
     n = settings.embedded_workers if workers is None else workers
     env = {**os.environ, "PHOTOFIELD_DATA_DIR": str(settings.data_dir.resolve()),
            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
@@ -61,6 +62,17 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
                 p.wait(timeout=settings.cancel_grace_seconds * 2 + 5)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def _first_signin(db, host: str, port: int) -> None:
+    """While no owner exists, a one-time sign-in link (the code is not a token: server/signin.py)."""
+    from server import signin
+
+    if signin.has_owner(db):
+        return
+    link = signin.signin_link(host, port, signin.create_code(db))
+    typer.echo(f"\nNo owner yet. Open this link within {signin.CODE_SECONDS // 60} minutes to sign in (it works "
+               f"once):\n\n    {link}\n", err=True)
 
 
 @app.command()

@@ -52,6 +52,15 @@ class JobCreate(BaseModel):
     callback_url: str | None = Field(default=None, max_length=2048)
 
 
+class ShareCreate(BaseModel):
+    label: str = Field(default="", max_length=200)
+    expires_in_seconds: int | None = Field(default=None, ge=60, le=31_536_000)
+
+
+class SigninExchange(BaseModel):
+    code: str = Field(min_length=1, max_length=200)
+
+
 # ------------------------------------------------------------------------------------------------- errors
 
 class Problem(Body):
@@ -287,8 +296,57 @@ class Artifact(Body):
     bytes: int
     media_type: str
     kind: str | MISSING = Field(default=MISSING,
-                                description="model | splat | mesh | onnx | cameras | points | report | render")
+                                description="model | splat | mesh | onnx | cameras | points | report | render | video")
 
 
 class ArtifactList(Body):
     items: list[Artifact]
+
+
+# ------------------------------------------------------------------------------------------------- shares
+
+class Share(Body):
+    id: str
+    job_id: str
+    label: str
+    prefix: str
+    created_at: DateTime
+    expires_at: DateTime | None
+    revoked: bool
+    expired: bool | MISSING = MISSING
+
+
+class ShareCreated(Share):
+    secret: str
+    url: str
+    embed_url: str
+
+
+class ShareList(Body):
+    items: list[Share]
+
+
+class ShareEmbed(Body):
+    html: str
+    url: str
+    width: int
+    height: int
+
+
+class SharedJob(Body):
+    method: str
+    preset: str
+    state: JobState
+    progress: float
+    finished_at: DateTime | None | MISSING = MISSING
+    label: str
+    expires_at: DateTime | None | MISSING = MISSING
+    metrics: dict[str, Any] | MISSING = MISSING
+    artifacts: list[Artifact]
+    video: str | None
+
+
+class SigninToken(Body):
+    token: str
+    owner: str
+    role: str

@@ -7,8 +7,9 @@
 - SecurityHeaders: Content-Security-Policy, X-Content-Type-Options, Referrer-Policy and the framing rule
   (X-Frame-Options / frame-ancestors), which is chosen per path prefix so that an embed route can allow
   framing while everything else refuses it.
-- RedactSecrets: a logging filter that replaces the values of `ticket=` and `access_token=` (and anything
-  shaped like a token or a ticket) with `***` in log records; installed on uvicorn's loggers and handlers.
+- RedactSecrets: a logging filter that replaces the values of `ticket=`, `code=` (sign-in links) and
+  `access_token=` (and anything shaped like a token, a ticket or a share secret) with `***` in log records;
+  installed on uvicorn's loggers and handlers.
 """
 
 from __future__ import annotations
@@ -84,8 +85,8 @@ DOCS_CSP = {**CSP, "script-src": "'self' 'unsafe-inline' https://cdn.jsdelivr.ne
 DEFAULT_CSP_BY_PREFIX: dict[str, dict[str, str]] = {"/api/docs": DOCS_CSP}
 
 NO_FRAMING = "'none'"
-# Path prefix -> frame-ancestors sources, for routes that may be framed (an embed route, e.g.
-# {"/embed/": "*"} or {"/embed/": "https://blog.example"}). Every other path refuses framing.
+# Path prefix -> frame-ancestors sources, for routes that may be framed (server/app.py: share pages, {"/s/":
+# "*"}). Every other path refuses framing.
 DEFAULT_FRAMING: dict[str, str] = {}
 
 
@@ -154,7 +155,8 @@ class SecurityHeaders:
 # ------------------------------------------------------------------------------------------------- logs
 
 _SECRET_PATTERNS = [
-    (re.compile(r"(?i)((?:access(?:_|%5f)token|ticket)=)[^&\s\"'#]*"), r"\1***"),
+    (re.compile(r"(?i)(?<!\w)((?:access(?:_|%5f)token|ticket|code)=)[^&\s\"'#]*"), r"\1***"),  # code: sign-in links
+    (re.compile(r"\bpfs_[A-Za-z0-9_\-]+"), "pfs_***"),  # a share secret (in /s/… paths)
     (re.compile(r"\bpft_[A-Za-z0-9_.\-]+"), "pft_***"),  # a ticket
     (re.compile(r"\bpf_[A-Za-z0-9_\-]{8,}"), "pf_***"),  # a bearer token
 ]

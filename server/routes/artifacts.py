@@ -28,7 +28,11 @@ async def list_artifacts(job_id: str, p: CurrentUser, st: StateDep) -> Response:
                        401: {}, 404: {}, 416: {}})
 def get_artifact(job_id: str, name: str, p: CurrentUser, st: StateDep,
                  range_: Annotated[str | None, Header(alias="range", include_in_schema=False)] = None) -> Response:
-    f = artifacts.artifact_file(st, p, job_id, name)
+    return file_response(artifacts.artifact_file(st, p, job_id, name), range_)
+
+
+def file_response(f: artifacts.ArtifactFile, range_: str | None) -> Response:
+    """The whole file, or the one byte range asked for (206)."""
     if not range_:
         return FileResponse(f.path, media_type=f.media_type, filename=f.name, headers={"Accept-Ranges": "bytes"})
     start, end = artifacts.byte_range(range_, f.size)

@@ -42,10 +42,15 @@ def artifact_file(st: AppState, p: Principal, job_id: str, name: str) -> Artifac
         if a is None:
             raise Problem(404, f"No artifact {name!r} for this job.", "NOT_FOUND",
                           "List artifacts with GET /api/v1/jobs/{id}/artifacts.")
+    return file_of(st, job_id, a)
+
+
+def file_of(st: AppState, job_id: str, a: Artifact) -> ArtifactFile:
+    """An artifact row's file, which must lie inside the job's folder (else 404)."""
     root = st.storage.job_dir(job_id).resolve()
     path = (root / a.relpath).resolve()
     if not path.is_relative_to(root) or not path.is_file():
-        raise Problem(404, f"No artifact {name!r} for this job.", "NOT_FOUND")
+        raise Problem(404, f"No artifact {a.name!r} for this job.", "NOT_FOUND")
     return ArtifactFile(path, a.name, a.media_type, path.stat().st_size)
 
 

@@ -9,6 +9,8 @@ from worker.store.models import (
     JobEvent,
     Owner,
     Scene,
+    Share,
+    SigninCode,
     Token,
     Upload,
     WebhookDelivery,
@@ -16,4 +18,4 @@ from worker.store.models import (
 )
 
 __all__ = ["Database", "utcnow", "Base", "Owner", "Token", "Scene", "Image", "Job", "JobEvent", "Artifact",
-           "WorkerRow", "Upload", "WebhookDelivery"]
+           "WorkerRow", "Upload", "WebhookDelivery", "Share", "SigninCode"]

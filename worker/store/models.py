@@ -156,3 +156,31 @@ class Upload(Base):
     parts: Mapped[list[Any]] = mapped_column(default=list)  # indices received
     state: Mapped[str] = mapped_column(String(12), default="open")  # open | committed
     created_at: Mapped[datetime]
+
+
+class Share(Base):
+    """A read-only link to one job's viewer and public artifacts (server/shares.py). The secret is shown once;
+    only its SHA-256 is kept, as for tokens."""
+
+    __tablename__ = "shares"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    owner_id: Mapped[str] = mapped_column(ForeignKey("owners.id", ondelete="CASCADE"))
+    secret_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(12))  # first characters, to tell shares apart in listings
+    label: Mapped[str] = mapped_column(String(200), default="")
+    created_at: Mapped[datetime]
+    expires_at: Mapped[datetime | None]
+    revoked_at: Mapped[datetime | None]
+
+
+class SigninCode(Base):
+    """A one-time sign-in code printed by `photofield serve` while no owner exists (server/signin.py): its
+    SHA-256 only, good once, until expires_at."""
+
+    __tablename__ = "signin_codes"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    code_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime]
+    expires_at: Mapped[datetime]
+    used_at: Mapped[datetime | None]
