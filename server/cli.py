@@ -1,4 +1,5 @@
-"""The `photofield` command: serve, worker, reconstruct, bench, token, webhook-secret."""
+"""The `photofield` command: serve, worker, reconstruct, bench, token, webhook-secret; and, against a running
+service, submit, jobs, get (server/cli_remote.py)."""
 
 from __future__ import annotations
 
@@ -261,6 +262,17 @@ def token_revoke(token_id: str, data: Path | None = typer.Option(None, help="Dat
         typer.echo(f"no token {token_id}", err=True)
         raise typer.Exit(1)
     typer.echo("revoked")
+
+
+def _register_remote() -> None:
+    from server import cli_remote
+
+    app.command("submit")(cli_remote.submit)
+    app.command("jobs")(cli_remote.jobs)
+    app.command("get")(cli_remote.get)
+
+
+_register_remote()
 
 
 if __name__ == "__main__":
