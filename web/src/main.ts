@@ -1,10 +1,11 @@
 import "./style.css";
-import { getToken, setToken, setUnauthorizedHandler } from "./api/client";
+import { exchangeSigninCode, getToken, setToken, setUnauthorizedHandler } from "./api/client";
 import { clear, h } from "./lib/dom";
 import { comparePage } from "./pages/compare";
 import { jobPage } from "./pages/job";
 import { jobsPage } from "./pages/jobs";
 import { scenesPage } from "./pages/scenes";
+import { sharePage } from "./pages/share";
 import { signinPage } from "./pages/signin";
 import { uploadPage } from "./pages/upload";
 import { viewerPage } from "./pages/viewer";
@@ -82,5 +83,33 @@ setUnauthorizedHandler(() => {
   }
 });
 
-window.addEventListener("hashchange", () => void route());
-void route();
+/** /signin?code=… (the link `photofield serve` prints on first start): the code leaves the address bar and
+ * history at once, and is traded for a token kept like a pasted one. */
+async function signinWithCode(): Promise<void> {
+  const code = new URLSearchParams(location.search).get("code");
+  history.replaceState(null, "", "/#/signin");
+  if (!code) return;
+  try {
+    setToken(await exchangeSigninCode(code));
+    history.replaceState(null, "", "/#/upload");
+  } catch {
+    setToken(null);
+    history.replaceState(null, "", "/#/signin?link=used");
+  }
+}
+
+async function boot(): Promise<void> {
+  const share = /^\/s\/([^/]+)\/?$/.exec(location.pathname);
+  if (share) {
+    // A share link: its read-only viewer only; no sign-in, no navigation, no token sent anywhere.
+    document.querySelector(".brand")?.removeAttribute("href");
+    document.title = "Shared · Photofield";
+    await sharePage(main, decodeURIComponent(share[1]));
+    return;
+  }
+  if (location.pathname === "/signin") await signinWithCode();
+  window.addEventListener("hashchange", () => void route());
+  void route();
+}
+
+void boot();

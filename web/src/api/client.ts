@@ -155,3 +155,34 @@ export function getInfo(): Promise<Info> {
   }
   return infoCache.p;
 }
+
+export type Share = Schemas["Share"];
+export type ShareCreated = Schemas["ShareCreated"];
+export type SharedJob = Schemas["SharedJob"];
+export type ShareEmbed = Schemas["ShareEmbed"];
+
+/** A share link's own API (/s/{share}/…): no token, the secret in the path is the only credential. */
+export function shareBase(secret: string): string {
+  return `/s/${encodeURIComponent(secret)}`;
+}
+
+export function sharedArtifactUrl(secret: string, name: string): string {
+  return `${shareBase(secret)}/api/artifacts/${name.split("/").map(encodeURIComponent).join("/")}`;
+}
+
+/** ws(s)://host/s/{share}/api/stream?ticket=… with a fresh ticket the share issues. */
+export async function sharedStreamUrl(secret: string, loc: { protocol: string; host: string } = location): Promise<string> {
+  const res = await fetch(`${shareBase(secret)}/api/tickets`, {
+    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ scope: "stream" }),
+  });
+  if (!res.ok) throw problemFromText(res.status, await res.text());
+  const t = (await res.json()) as Ticket;
+  const proto = loc.protocol === "https:" ? "wss:" : "ws:";
+  return `${proto}//${loc.host}${shareBase(secret)}/api/stream?ticket=${encodeURIComponent(t.ticket)}`;
+}
+
+/** Trades a one-time sign-in code (the link `photofield serve` prints on first start) for a token. */
+export async function exchangeSigninCode(code: string): Promise<string> {
+  const out = await ok(api.POST("/api/v1/auth/exchange", { body: { code } }));
+  return out.token;
+}

@@ -521,6 +521,190 @@ export interface paths {
         patch?: never;
         trace?: never;
     };
+    "/api/v1/auth/exchange": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * Trade a one-time sign-in code (printed by `photofield serve` on first start) for a bearer token
+         * @description The code is good once, for 10 minutes; a used, expired or unknown code answers 401.
+         */
+        post: operations["exchangeSigninCode"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/jobs/{job_id}/shares": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        /** The job's share links (never their secrets), newest first */
+        get: operations["listShares"];
+        put?: never;
+        /** Make a read-only share link to the job's viewer (the secret is shown once) */
+        post: operations["createShare"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/api/v1/jobs/{job_id}/shares/{share_id}": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+                share_id: string;
+            };
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        post?: never;
+        /** Revoke a share link (it answers 404 from now on) */
+        delete: operations["revokeShare"];
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        /** The read-only viewer page of a shared job (the web client in share mode); frameable */
+        get: operations["sharePage"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}/embed": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        /** An iframe snippet that embeds the shared viewer */
+        get: operations["shareEmbed"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}/api/job": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        /** What the shared viewer shows of the job, with its public artifacts */
+        get: operations["sharedJob"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}/api/artifacts/{name}": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+                name: string;
+            };
+            cookie?: never;
+        };
+        /** Download one public artifact of the shared job (Range requests supported) */
+        get: operations["sharedArtifact"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}/api/render": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        /** Render one view of the shared job as JPEG (as GET /api/v1/jobs/{job_id}/render) */
+        get: operations["sharedRender"];
+        put?: never;
+        post?: never;
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
+    "/s/{share}/api/tickets": {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        get?: never;
+        put?: never;
+        /**
+         * A 60-second `stream` ticket for WS /s/{share}/api/stream, bound to the share
+         * @description The ticket stops opening streams once the share is revoked or expires. Scope `stream` only.
+         */
+        post: operations["createShareTicket"];
+        delete?: never;
+        options?: never;
+        head?: never;
+        patch?: never;
+        trace?: never;
+    };
 }
 export type webhooks = Record<string, never>;
 export interface components {
@@ -771,11 +955,74 @@ export interface components {
             name: string;
             bytes: number;
             media_type: string;
-            /** @description model | splat | mesh | onnx | cameras | points | report | render */
+            /** @description model | splat | mesh | onnx | cameras | points | report | render | video */
             kind?: string;
         };
         ArtifactList: {
             items: components["schemas"]["Artifact"][];
+        };
+        ShareCreate: {
+            label?: string;
+            /** @description none: until revoked */
+            expires_in_seconds?: number | null;
+        };
+        Share: {
+            id: string;
+            job_id: string;
+            label: string;
+            /** @description the secret's first characters, to tell shares apart */
+            prefix: string;
+            /** Format: date-time */
+            created_at: string;
+            /** Format: date-time */
+            expires_at: string | null;
+            revoked: boolean;
+            expired?: boolean;
+        };
+        ShareCreated: components["schemas"]["Share"] & {
+            /** @description shown once; only its SHA-256 is kept */
+            secret: string;
+            /** @description the viewer page, /s/{secret} */
+            url: string;
+            /** @description GET it for the iframe snippet */
+            embed_url: string;
+        };
+        ShareList: {
+            items: components["schemas"]["Share"][];
+        };
+        ShareEmbed: {
+            /** @description <iframe src=… width=… height=…> */
+            html: string;
+            url: string;
+            width: number;
+            height: number;
+        };
+        SharedJob: {
+            method: string;
+            preset: string;
+            state: components["schemas"]["JobState"];
+            progress: number;
+            /** Format: date-time */
+            finished_at?: string | null;
+            label: string;
+            /** Format: date-time */
+            expires_at?: string | null;
+            /** @description psnr, ssim, n_gaussians where known */
+            metrics?: {
+                [key: string]: unknown;
+            };
+            artifacts: components["schemas"]["Artifact"][];
+            /** @description the name of the job's video artifact, if it has one */
+            video: string | null;
+        };
+        SigninExchange: {
+            code: string;
+        };
+        SigninToken: {
+            /** @description a bearer token (pf_…); keep it secret */
+            token: string;
+            owner: string;
+            role: string;
         };
         Worker: {
             id: string;
@@ -817,6 +1064,8 @@ export interface components {
         SceneId: string;
         JobId: string;
         UploadId: string;
+        /** @description the share's secret (pfs_…) */
+        ShareSecret: string;
     };
     requestBodies: never;
     headers: never;
@@ -1636,6 +1885,288 @@ export interface operations {
             409: components["responses"]["Problem"];
             422: components["responses"]["Problem"];
             429: components["responses"]["Problem"];
+        };
+    };
+    exchangeSigninCode: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path?: never;
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["SigninExchange"];
+            };
+        };
+        responses: {
+            /** @description A new bearer token */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SigninToken"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    listShares: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Shares */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ShareList"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    createShare: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["ShareCreate"];
+            };
+        };
+        responses: {
+            /** @description The share with its secret and links */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ShareCreated"];
+                };
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    revokeShare: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                job_id: components["parameters"]["JobId"];
+                share_id: string;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description Revoked */
+            204: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content?: never;
+            };
+            401: components["responses"]["Problem"];
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+            429: components["responses"]["Problem"];
+        };
+    };
+    sharePage: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description HTML page */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "text/html": string;
+                };
+            };
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+        };
+    };
+    shareEmbed: {
+        parameters: {
+            query?: {
+                width?: number;
+                height?: number;
+            };
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description The snippet */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["ShareEmbed"];
+                };
+            };
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+        };
+    };
+    sharedJob: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description The shared job */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["SharedJob"];
+                };
+            };
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+        };
+    };
+    sharedArtifact: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+                name: string;
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description The file */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/octet-stream": string;
+                };
+            };
+            /** @description Partial content */
+            206: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/octet-stream": string;
+                };
+            };
+            404: components["responses"]["Problem"];
+            416: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+        };
+    };
+    sharedRender: {
+        parameters: {
+            query: {
+                pose: string;
+                w?: number;
+                h?: number;
+                fov?: number;
+            };
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        requestBody?: never;
+        responses: {
+            /** @description JPEG frame */
+            200: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "image/jpeg": string;
+                };
+            };
+            404: components["responses"]["Problem"];
+            409: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
+        };
+    };
+    createShareTicket: {
+        parameters: {
+            query?: never;
+            header?: never;
+            path: {
+                /** @description the share's secret (pfs_…) */
+                share: components["parameters"]["ShareSecret"];
+            };
+            cookie?: never;
+        };
+        requestBody: {
+            content: {
+                "application/json": components["schemas"]["TicketCreate"];
+            };
+        };
+        responses: {
+            /** @description Ticket */
+            201: {
+                headers: {
+                    [name: string]: unknown;
+                };
+                content: {
+                    "application/json": components["schemas"]["Ticket"];
+                };
+            };
+            404: components["responses"]["Problem"];
+            422: components["responses"]["Problem"];
         };
     };
 }

@@ -6,10 +6,26 @@ import { orbitPose, pan, rotate, zoom, type OrbitState } from "./orbit";
 
 const IDLE_MS = 180;
 
+/** Where frames come from: a job of the signed-in owner (by default), or a share link (pages/share.ts). */
+export interface FrameSource {
+  streamUrl(): Promise<string>; // a WebSocket URL with a fresh ticket
+  renderUrl(q: URLSearchParams): string; // GET one JPEG
+  headers(): Record<string, string>;
+}
+
+export function jobFrames(jobId: string): FrameSource {
+  return {
+    streamUrl: () => streamUrl(jobId),
+    renderUrl: (q) => `/api/v1/jobs/${encodeURIComponent(jobId)}/render?${q}`,
+    headers: authHeaders,
+  };
+}
+
 export interface StreamViewOpts {
   jobId: string;
   orbit: OrbitState;
   live?: () => boolean; // re-request periodically while the job trains
+  source?: FrameSource;
 }
 
 export class StreamView {
@@ -35,7 +51,10 @@ export class StreamView {
   orbit: OrbitState;
   private ro: ResizeObserver;
 
+  private source: FrameSource;
+
   constructor(private opts: StreamViewOpts) {
+    this.source = opts.source ?? jobFrames(opts.jobId);
     this.orbit = opts.orbit;
     this.home = opts.orbit;
     this.canvas = h("canvas", {
@@ -67,7 +86,7 @@ export class StreamView {
     let opened = false;
     let url: string;
     try {
-      url = await streamUrl(this.opts.jobId); // a fresh ticket: the token never goes in a URL
+      url = await this.source.streamUrl(); // a fresh ticket: the token never goes in a URL
     } catch (err) {
       const e = err as Error & { code?: string };
       this.useHttp(`no stream ticket (${[e.code, e.message].filter(Boolean).join(": ")})`);
@@ -135,7 +154,7 @@ export class StreamView {
       return;
     }
     const q = new URLSearchParams({ pose: r.pose.map((v) => Number(v.toFixed(6))).join(","), w: String(r.w), h: String(r.h), fov: String(Number(r.fov.toFixed(3))) });
-    fetch(`/api/v1/jobs/${encodeURIComponent(this.opts.jobId)}/render?${q}`, { headers: authHeaders() })
+    fetch(this.source.renderUrl(q), { headers: this.source.headers() })
       .then(async (res) => {
         if (!res.ok) throw problemFromText(res.status, await res.text());
         return res.blob();

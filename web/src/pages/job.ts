@@ -6,6 +6,7 @@ import { errorBox, growthNote, progressCell, psnrOf, stateBadge, stopReason } fr
 import { TERMINAL, watchJob } from "../lib/liveJob";
 import { eventPayload } from "../lib/sse";
 import { go } from "../main";
+import { sharePanel } from "./shares";
 
 const MAX_LOG = 200_000;
 
@@ -24,8 +25,9 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
   const warnings = h("div");
   const log = h("pre", { class: "log", "data-testid": "log", tabindex: 0, "aria-label": "Job log" });
   const actionMsg = h("p", { role: "alert", class: "error" });
+  const shares = sharePanel(id);
   root.append(
-    title, conn, head, progressMsg, errorSlot, actions, actionMsg,
+    title, conn, head, progressMsg, errorSlot, actions, actionMsg, shares,
     h("div", { class: "grid2" },
       h("section", { class: "card" }, h("h2", {}, "Held-out PSNR over time"), curve),
       h("section", { class: "card" }, h("h2", {}, "Metrics"), metrics)),
@@ -87,6 +89,7 @@ export async function jobPage(root: HTMLElement, [id]: string[]): Promise<() => 
       if (j.state === "succeeded" || j.state === "running") actions.append(h("a", { class: "button primary", href: `#/view/${j.id}`, "data-testid": "open-viewer" }, "Open viewer"));
       if (TERMINAL.has(j.state)) actions.append(h("button", { type: "button", "data-testid": "delete", onclick: () => void act("delete") }, "Delete"));
       actions.append(h("a", { class: "button", href: `#/compare/${j.scene_id}` }, "Compare jobs of this scene"));
+      actions.append(h("button", { type: "button", "data-testid": "share", "aria-controls": "share-panel", onclick: () => { shares.hidden = !shares.hidden; } }, "Share"));
     }
 
     const pts = curveOf(j.metrics as Record<string, unknown>).map((p) => ({ x: p.t, y: p.psnr }));

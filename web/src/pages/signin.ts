@@ -6,7 +6,8 @@ export function signinPage(root: HTMLElement): void {
   const q = new URLSearchParams(location.hash.split("?")[1] ?? "");
   const next = q.get("next") || "/upload";
   const input = h("input", { id: "token", name: "token", type: "password", autocomplete: "current-password", required: true, placeholder: "pf_…" });
-  const msg = h("p", { role: "status", class: "error" }, q.get("expired") ? "Your token was not accepted; sign in again." : "");
+  const msg = h("p", { role: "status", class: "error" }, q.get("expired") ? "Your token was not accepted; sign in again." :
+    q.get("link") ? "That sign-in link was used already or has expired; paste a token instead." : "");
   const button = h("button", { type: "submit", class: "primary" }, "Sign in");
   const form = h(
     "form",
