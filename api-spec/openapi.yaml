@@ -16,7 +16,8 @@ info:
     refused everywhere else. Access logs show neither (`ticket=***`).
 
     Every response carries `Content-Security-Policy`, `X-Content-Type-Options: nosniff`,
-    `Referrer-Policy: no-referrer` and `X-Frame-Options: DENY` (`frame-ancestors 'none'`).
+    `Referrer-Policy: no-referrer` and `X-Frame-Options: DENY` (`frame-ancestors 'none'`), except the share
+    pages under `/s/`, which any site may frame (`frame-ancestors *`).
 
     **Server-sent events** (`GET /api/v1/jobs/{job_id}/events`): each stored event is sent with `id:` (resume
     with `Last-Event-ID`), `event:` one of `state`, `stage`, `progress` (the current stage's own fraction),
