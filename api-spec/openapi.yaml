@@ -604,7 +604,7 @@ paths:
       security: []
       requestBody:
         required: true
-        content: {application/json: {schema: {$ref: "#/components/schemas/TicketCreate"}}}
+        content: {application/json: {schema: {$ref: "#/components/schemas/ShareTicketCreate"}}}
       responses:
         "201": {description: Ticket, content: {application/json: {schema: {$ref: "#/components/schemas/Ticket"}}}}
         "404": {$ref: "#/components/responses/Problem"}
@@ -898,6 +898,11 @@ components:
       required: [items]
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Share"}}
+    ShareTicketCreate:
+      type: object
+      required: [scope]
+      properties:
+        scope: {type: string, enum: [stream], description: "a share opens its job's frame stream only"}
     ShareEmbed:
       type: object
       required: [html, url, width, height]

@@ -247,6 +247,10 @@ class ShareList(TypedDict):
     items: 'list[Share]'
 
 
+class ShareTicketCreate(TypedDict):
+    scope: "Literal['stream']"  # a share opens its job's frame stream only
+
+
 class ShareEmbed(TypedDict):
     html: 'str'  # <iframe src=… width=… height=…>
     url: 'str'

@@ -57,6 +57,10 @@ class ShareCreate(BaseModel):
     expires_in_seconds: int | None = Field(default=None, ge=60, le=31_536_000)
 
 
+class ShareTicketCreate(BaseModel):
+    scope: Literal["stream"]
+
+
 class SigninExchange(BaseModel):
     code: str = Field(min_length=1, max_length=200)
 

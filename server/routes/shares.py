@@ -85,11 +85,7 @@ def shared_render(share: str, pose: str, st: StateDep,
 
 
 @public.post("/api/tickets", operation_id="createShareTicket", status_code=201, responses={404: {}})
-def share_ticket(share: str, body: schemas.TicketCreate, st: StateDep, response: Response) -> schemas.Ticket:
-    if body.scope != "stream":
-        from server.problems import Problem
-
-        raise Problem(422, "A share gives stream tickets only.", "VALIDATION_ERROR")
+def share_ticket(share: str, body: schemas.ShareTicketCreate, st: StateDep, response: Response) -> schemas.Ticket:
     issued = shares.share_ticket(st, share)
     response.headers["Cache-Control"] = "no-store"
     return schemas.Ticket(ticket=issued.ticket, expires_at=issued.expires_at, job_id=issued.job_id,

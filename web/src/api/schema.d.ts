@@ -990,6 +990,13 @@ export interface components {
         ShareList: {
             items: components["schemas"]["Share"][];
         };
+        ShareTicketCreate: {
+            /**
+             * @description a share opens its job's frame stream only
+             * @enum {string}
+             */
+            scope: "stream";
+        };
         ShareEmbed: {
             /** @description <iframe src=… width=… height=…> */
             html: string;
@@ -2152,7 +2159,7 @@ export interface operations {
         };
         requestBody: {
             content: {
-                "application/json": components["schemas"]["TicketCreate"];
+                "application/json": components["schemas"]["ShareTicketCreate"];
             };
         };
         responses: {
