@@ -12,7 +12,7 @@ from PIL import Image
 
 from photofield_client import Client
 from tests.conftest import wait_job
-from tests.server.test_browser import ARGS, CHROMIUM, ensure_web_built, shot
+from tests.server.test_browser import ARGS, CHROMIUM, ensure_web_built, pixel_spread, shot
 
 pytestmark = [
     pytest.mark.browser,
@@ -50,7 +50,6 @@ def test_signin_link_and_share_link_in_chromium(live_server, datasets, tmp_path)
     ensure_web_built()
     log = next(tmp_path.glob("server-*.log")).read_text()
     link = re.search(r"http://127\.0\.0\.1:\d+/signin\?code=[A-Za-z0-9_\-]+", log).group(0)
-    job_id = gaussians_job(live_server, datasets)
     errors: list[str] = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=WEBGL_ARGS, headless=True)
@@ -69,7 +68,9 @@ def test_signin_link_and_share_link_in_chromium(live_server, datasets, tmp_path)
             page.wait_for_url("**/#/signin**")
             expect(page.locator("[role=status]")).to_contain_text("used already or has expired")
 
-            # The job's owner makes a share link from the job page.
+            # The job's owner makes a share link from the job page (the code above lives 10 minutes: the
+            # job, which may take longer on a busy machine, runs after it).
+            job_id = gaussians_job(live_server, datasets)
             page.evaluate(f"localStorage.setItem('photofield.token', {live_server.token!r})")
             page.goto(f"{live_server.url}/#/jobs/{job_id}")
             page.click("[data-testid=share]")
@@ -82,9 +83,9 @@ def test_signin_link_and_share_link_in_chromium(live_server, datasets, tmp_path)
             shot(page, "job-share")
 
             # A fresh context, no token: the shared viewer shows the splats.
-            guest = browser.new_context(viewport={"width": 1024, "height": 700})
+            guest = browser.new_context(viewport={"width": 800, "height": 600})
             view = guest.new_page()
-            view.set_default_timeout(120_000)
+            view.set_default_timeout(180_000)  # software WebGL renders a frame or two a second
             view.on("pageerror", lambda e: errors.append(f"guest pageerror: {e}"))
             sent_auth: list[str] = []
             view.on("request", lambda r: sent_auth.append(r.url) if "authorization" in r.headers else None)
@@ -92,11 +93,19 @@ def test_signin_link_and_share_link_in_chromium(live_server, datasets, tmp_path)
             assert resp.status == 200
             expect(view.locator("[data-testid=share-title]")).to_have_text("for a friend")
             expect(view.locator("[data-testid=share-splat][data-loaded=true]")).to_be_visible()
-            canvas = view.locator("[data-testid=share-splat] canvas")
-            view.wait_for_timeout(1500)  # a few frames of the splat viewer
-            colours, lum = spread(canvas.screenshot())
+            box = view.locator("[data-testid=share-splat] canvas").bounding_box()
+            # A clip of the page, not an element screenshot: that waits for two equal frames, which a
+            # WebGL render loop on a software rasterizer may not give in time.
+            colours, lum = spread(view.screenshot(clip=box))
             assert colours > 20 and lum > 20, f"the splat view looks blank: {colours} colours, range {lum}"
             shot(view, "share-splat")
+            # The streamed view: frames over the share's WebSocket (a ticket the share issued).
+            view.click("[role=tab][data-tab=stream]")
+            view.wait_for_function(
+                "() => Number(document.querySelector('[data-testid=stream-canvas]')?.dataset.frames || 0) >= 1")
+            assert view.locator("[data-testid=hud]").inner_text().startswith("WS")
+            frame = pixel_spread(view, "[data-testid=stream-canvas]")
+            assert frame["colours"] > 8 and frame["range"] > 10, f"blank streamed frame: {frame}"
             assert view.evaluate("localStorage.getItem('photofield.token')") is None and not sent_auth
 
             # Revoked from the job page: the link is a 404 at once.
