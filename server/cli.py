@@ -1,4 +1,5 @@
-"""The `photofield` command: serve, worker, reconstruct, render, bench, token, webhook-secret."""
+"""The `photofield` command: serve, worker, reconstruct, render, bench, token, webhook-secret; and, against a
+running service, submit, jobs, get (server/cli_remote.py)."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
 
     settings = _settings(data)
     app_ = create_app(settings)  # migrates the database before workers start
+    _first_signin(app_.state.pf.db, host, port)
     n = settings.embedded_workers if workers is None else workers
     env = {**os.environ, "PHOTOFIELD_DATA_DIR": str(settings.data_dir.resolve()),
            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
@@ -61,6 +63,17 @@ def serve(host: str = "127.0.0.1", port: int = 8000, data: Path | None = typer.O
                 p.wait(timeout=settings.cancel_grace_seconds * 2 + 5)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def _first_signin(db, host: str, port: int) -> None:
+    """While no owner exists, a one-time sign-in link (the code is not a token: server/signin.py)."""
+    from server import signin
+
+    if signin.has_owner(db):
+        return
+    link = signin.signin_link(host, port, signin.create_code(db))
+    typer.echo(f"\nNo owner yet. Open this link within {signin.CODE_SECONDS // 60} minutes to sign in (it works "
+               f"once):\n\n    {link}\n", err=True)
 
 
 @app.command()
@@ -275,6 +288,17 @@ def token_revoke(token_id: str, data: Path | None = typer.Option(None, help="Dat
         typer.echo(f"no token {token_id}", err=True)
         raise typer.Exit(1)
     typer.echo("revoked")
+
+
+def _register_remote() -> None:
+    from server import cli_remote
+
+    app.command("submit")(cli_remote.submit)
+    app.command("jobs")(cli_remote.jobs)
+    app.command("get")(cli_remote.get)
+
+
+_register_remote()
 
 
 if __name__ == "__main__":

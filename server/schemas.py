@@ -73,6 +73,19 @@ class VideoCreate(BaseModel):
     fov_deg: float | None = Field(default=None, ge=10, le=120)
 
 
+class ShareCreate(BaseModel):
+    label: str = Field(default="", max_length=200)
+    expires_in_seconds: int | None = Field(default=None, ge=60, le=31_536_000)
+
+
+class ShareTicketCreate(BaseModel):
+    scope: Literal["stream"]
+
+
+class SigninExchange(BaseModel):
+    code: str = Field(min_length=1, max_length=200)
+
+
 # ------------------------------------------------------------------------------------------------- errors
 
 class Problem(Body):
@@ -316,7 +329,6 @@ class ArtifactList(Body):
 
 
 # ------------------------------------------------------------------------------ view transform, continue
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
 class CropBox(Body):
@@ -350,3 +362,52 @@ class ContinueCreate(BaseModel):
                                                                        "ended")
     max_gaussians: int | MISSING = Field(default=MISSING, ge=0, le=10_000_000,
                                          description="gaussians: the new ceiling (never below the model's count)")
+
+
+# ------------------------------------------------------------------------------------------------- shares
+
+class Share(Body):
+    id: str
+    job_id: str
+    label: str
+    prefix: str
+    created_at: DateTime
+    expires_at: DateTime | None
+    revoked: bool
+    expired: bool | MISSING = MISSING
+
+
+class ShareCreated(Share):
+    secret: str
+    url: str
+    embed_url: str
+
+
+class ShareList(Body):
+    items: list[Share]
+
+
+class ShareEmbed(Body):
+    html: str
+    url: str
+    width: int
+    height: int
+
+
+class SharedJob(Body):
+    method: str
+    preset: str
+    state: JobState
+    progress: float
+    finished_at: DateTime | None | MISSING = MISSING
+    label: str
+    expires_at: DateTime | None | MISSING = MISSING
+    metrics: dict[str, Any] | MISSING = MISSING
+    artifacts: list[Artifact]
+    video: str | None
+
+
+class SigninToken(Body):
+    token: str
+    owner: str
+    role: str

@@ -45,13 +45,19 @@ def artifact_file(st: AppState, p: Principal, job_id: str, name: str, frame: str
         if a is None:
             raise Problem(404, f"No artifact {name!r} for this job.", "NOT_FOUND",
                           "List artifacts with GET /api/v1/jobs/{id}/artifacts.")
+    return file_of(st, job_id, a, frame)
+
+
+def file_of(st: AppState, job_id: str, a: Artifact, frame: str = "aligned") -> ArtifactFile:
+    """An artifact row's file, which must lie inside the job's folder (else 404), in the aligned frame where
+    it is an export worker/reframe.py knows (unless `frame` is "original")."""
     root = st.storage.job_dir(job_id).resolve()
     path = (root / a.relpath).resolve()
     if not path.is_relative_to(root) or not path.is_file():
-        raise Problem(404, f"No artifact {name!r} for this job.", "NOT_FOUND")
-    if frame == "aligned" and name in REFRAMED and path == (root / "exports" / name).resolve():
+        raise Problem(404, f"No artifact {a.name!r} for this job.", "NOT_FOUND")
+    if frame == "aligned" and a.name in REFRAMED and path == (root / "exports" / a.name).resolve():
         vt = job_transform(root)
-        aligned = reframed(root, name, vt) if vt is not None else None
+        aligned = reframed(root, a.name, vt) if vt is not None else None
         path = aligned or path
     return ArtifactFile(path, a.name, a.media_type, path.stat().st_size)
 
