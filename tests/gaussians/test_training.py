@@ -647,7 +647,7 @@ def test_textureless_views_fall_back_to_random_points(tmp_path, datasets):
         Image.new("RGB", (c.width, c.height), (128, 128, 128)).save(p)
         cams.append(dataclasses.replace(c, image_path=str(p)))
     scene = dataclasses.replace(scene, cameras=cams, background=None)
-    tr = Trainer(scene, tmp_path / "run", make_config("balanced", {"init_random": 700}),
+    tr = Trainer(scene, tmp_path / "run", make_config("balanced", {"init_random": 700, "background_model": "off"}),
                  StageContext(out_dir=tmp_path, threads=1))
     assert tr.init["from"] == "random" and tr.init["points"] == 700
     assert "points triangulated" in tr.init["triangulation"]["reason"]

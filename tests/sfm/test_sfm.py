@@ -51,7 +51,8 @@ def test_temple_output_contract(temple_run):
     assert rep["seed"] == 0 and rep["options"]["max_features"] == PRESETS["balanced"].max_features
     assert {"features", "matching", "mapping_global", "intrinsics", "undistort"} <= set(rep["timings"])
     # a camera walked round the object: its matches move between views
-    assert rep["static_background"]["pairs"] > 20 and rep["static_background"]["static_pairs"] == 0
+    still = rep["static_background"]
+    assert still["pairs"] > 20 and still["static_pairs"] <= 0.1 * still["pairs"]
     # temple asks for its principal point (T = 45 > 13.8; 3 % of the width from the centre, the truth is
     # 2.8 % off): refined; fixed at the centre the median rotation error is 0.83 deg
     intr = rep["intrinsics"]

@@ -57,11 +57,12 @@ def make_gaussians_job(job_dir: Path, n: int = 400, seed: int = 0) -> Path:
 def make_nerf_job(job_dir: Path) -> Path:
     from worker.nerf.config import make_config
     from worker.nerf.model import CKPT, Model, save_checkpoint
+    from worker.nerf.space import Space
 
     job_dir = Path(job_dir)
     scene = write_scene(job_dir, "nerf")
     cfg = make_config("preview", {}, scene)
-    model = Model(cfg, 1.5, 64, "cpu", (0.0, 0.0, 0.0))
+    model = Model(cfg, Space("bounded", 1.5), 64, "cpu", (0.0, 0.0, 0.0))
     (job_dir / "model").mkdir(parents=True, exist_ok=True)
     save_checkpoint(job_dir / "model" / CKPT, model, None, {"step": 0})
     return job_dir

@@ -153,13 +153,17 @@ function setup(container: HTMLElement, orbit: OrbitState, antialias: boolean) {
   return { renderer, scene, camera, controls, dispose };
 }
 
-/** scene.spz (Niantic's format keeps every SH band, so view-dependent colour survives; .splat drops it). */
+/** scene.spz (Niantic's format keeps every SH band, so view-dependent colour survives; .splat drops it), or
+ * a scene.splat. */
 export async function splatView(container: HTMLElement, bytes: ArrayBuffer, orbit: OrbitState, onPick?: PickFn, onBoxDrag?: BoxDragFn): Promise<View3D> {
   const { SparkRenderer, SplatMesh, SplatFileType } = await import("@sparkjsdev/spark");
   const v = setup(container, orbit, false);
   const spark = new SparkRenderer({ renderer: v.renderer });
   v.scene.add(spark);
-  const mesh = new SplatMesh({ fileBytes: new Uint8Array(bytes), fileType: SplatFileType.SPZ, fileName: "scene.spz" });
+  const data = new Uint8Array(bytes);
+  const spz = data[0] === 0x1f && data[1] === 0x8b; // .spz is gzip; anything else is taken as a .splat
+  const mesh = new SplatMesh({ fileBytes: data, fileType: spz ? SplatFileType.SPZ : SplatFileType.SPLAT,
+    fileName: spz ? "scene.spz" : "scene.splat" });
   v.scene.add(mesh);
   await mesh.initialized;
   pickOnClick(v, onPick);

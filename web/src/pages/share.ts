@@ -46,7 +46,7 @@ export async function sharePage(root: HTMLElement, secret: string): Promise<void
   }
   const items = job.artifacts;
   const { normalised, input } = await orbits(secret, items);
-  const splat = findArtifact(items, "splat", ".splat");
+  const splat = findArtifact(items, "splat", ".spz") ?? findArtifact(items, "splat", ".splat");
   const mesh = findArtifact(items, "mesh", ".glb");
   const video = job.video ? items.find((a) => a.name === job.video) : undefined;
   const stage = h("div", { "data-testid": "viewport" });
