@@ -110,13 +110,18 @@ def test_appearance_learns_a_views_exposure_and_stays_out_of_renders(tmp_path, l
     tr, m = _run(scene, tmp_path / "run", max_steps=200, masks="off", background_model="off", prune_near="off",
                  background="white", appearance_lr=1e-2)
     assert m["images"]["appearance"]
-    gains = [float(torch.diagonal(a).mean()) for a in tr.appearance.A]
+    gains = [float(torch.diagonal(a.detach()).mean()) for a in tr.appearance.A]
     assert gains[0] < min(gains[1:]) - 0.1, gains  # the dark view's transform darkens
     assert all(abs(g - 1) < 0.1 for g in gains[1:])
     assert {"psnr_right", "psnr_right_fit"} <= set(m["images"])
-    # the plain score renders without any transform: re-scoring the model's own renders gives it back
-    v = m["views"][0]
-    assert "psnr_right_fit" in v and v["psnr"] == pytest.approx(m["views"][0]["psnr"])
+    assert "psnr_right_fit" in m["views"][0]
+    # renders (evaluation, exports, the viewer) never see a transform: changing them all changes no render
+    cam = scene.test[0]
+    before = tr.render_np(cam)
+    with torch.no_grad():
+        for a in tr.appearance.A:
+            a.mul_(0.5)
+    assert np.array_equal(tr.render_np(cam), before)
 
 
 def test_appearance_penalty_pulls_towards_identity():
